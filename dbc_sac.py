@@ -1,0 +1,692 @@
+"""SAC + Deep Bisimulation for Control (DBC) on the noisy sparse cart-pole.
+
+Paper: "Deep Policy Similarities" (DeePS), section "Learning-based bisimulation metrics" and
+the DBC rows of Tables 2 and 3. DBC (Zhang et al. 2021) shapes the encoder phi so that L1
+distances between latent states follow the reward-based bisimulation metric, with a learned
+forward model T standing in for the transition distribution; this script adds to
+`sac_continuous_cartpole.py` the forward model, the reward decoder, the bisimulation loss, the
+optional intrinsic reward and the latent ball constraint of Kemertas & Aumentado-Armstrong 2021.
+Spec: SPEC.md sections 1, 2.1, 3 and 4.
+
+Run:
+    python dbc_sac.py --noise 0.1 --seed 3
+    python dbc_sac.py --noise 0.1 --intrinsic-reward --latent-constraint normalize
+    python dbc_sac.py --sparsity 1.0 --randomize-rewards \
+        --hidden-dim 128 --batch-size 1024 --lr-decay 0.99        # experiment 2
+    tensorboard --logdir runs
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (prefix of the run folder)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the envs)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
+    cuda: bool = True
+    """if toggled, a GPU is used when one is present"""
+    run_dir: str = "runs"
+    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
+    run_name: Optional[str] = None
+    """name of the run folder; default `<env>__<exp_name>__<seed>__<unix time>`"""
+    save_model: bool = False
+    """if toggled, the networks' state dicts are saved into the run folder"""
+    progress_bar: bool = True
+    """if toggled, a progress bar is shown when stderr is a terminal"""
+
+    # Environment (SPEC 2.1)
+    noise: float = 0.0
+    """sigma of the N(0, sigma^2) noise in each extra observation dimension"""
+    noise_dims: int = 8
+    """number of extra noise dimensions appended to the 4 state values"""
+    sparsity: float = 0.01
+    """relative size rho of the rewarded region, in (0, 1]; 1 is the dense cart-pole reward"""
+    randomize_rewards: bool = False
+    """if toggled, each rewarded step pays u ~ U(0.5, 1.5) (experiment 2)"""
+
+    # Algorithm (SPEC 3)
+    total_timesteps: int = 50_000
+    """total environment steps"""
+    learning_starts: int = 1_000
+    """random-action steps before learning; then as many updates at once, then 1 per step"""
+    buffer_size: int = 50_000
+    """replay buffer capacity"""
+    batch_size: int = 512
+    """minibatch size of every update"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.005
+    """Polyak rate of the target critic and target encoder"""
+    target_network_frequency: int = 2
+    """target networks are updated every this many updates"""
+    policy_frequency: int = 2
+    """actor and alpha are updated every this many updates"""
+    q_lr: float = 1e-3
+    """learning rate of the critic and encoder"""
+    policy_lr: float = 1e-3
+    """learning rate of the actor"""
+    alpha_lr: float = 1e-3
+    """learning rate of the entropy temperature"""
+    init_alpha: float = 0.01
+    """initial entropy temperature alpha"""
+    autotune: bool = True
+    """if toggled, alpha is tuned towards the target entropy -|A|"""
+    feature_dim: int = 50
+    """width of the encoder phi and of its output"""
+    hidden_dim: int = 256
+    """width of the actor and Q-head hidden layers (experiment 2: 128)"""
+    lr_decay: float = 1.0
+    """every learning rate is multiplied by this every 1,000 environment steps (experiment 2: 0.99)"""
+    eval_frequency: int = 2_000
+    """evaluate every this many environment steps (and at the end)"""
+    eval_episodes: int = 10
+    """episodes per evaluation, run as one batched vector env with action tanh(mean)"""
+    log_frequency: int = 100
+    """losses are logged (and checked for NaN) every this many updates"""
+
+    # DBC (SPEC 4)
+    bisim_coef: float = 0.5
+    """weight of the bisimulation loss in the representation loss"""
+    encoder_lr: float = 1e-3
+    """learning rate of the representation optimizer (encoder)"""
+    decoder_lr: float = 1e-3
+    """learning rate of the forward model and reward decoder"""
+    transition_hidden_dim: int = 512
+    """hidden width of the forward model and reward decoder"""
+    intrinsic_reward: bool = False
+    """if toggled, the stored reward adds 2 * min(forward-model error, 0.1) (never in evaluation)"""
+    latent_constraint: Literal["none", "normalize"] = "none"
+    """normalize: phi(s) and T's output are rescaled into the L2 ball of radius 0.5 / (1 - gamma)"""
+
+
+# Flags that must be > 0; check_args adds the range rules of the others.
+POSITIVE_ARGS = (
+    "total_timesteps",
+    "buffer_size",
+    "batch_size",
+    "q_lr",
+    "policy_lr",
+    "alpha_lr",
+    "init_alpha",
+    "feature_dim",
+    "hidden_dim",
+    "eval_frequency",
+    "eval_episodes",
+    "log_frequency",
+    "policy_frequency",
+    "target_network_frequency",
+    "lr_decay",
+    "encoder_lr",
+    "decoder_lr",
+    "transition_hidden_dim",
+)
+
+
+def check_args(args: Args) -> list[str]:
+    """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
+    rules = {
+        "sparsity": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
+        "noise": (lambda v: 0.0 <= v < math.inf, "be a finite number >= 0"),
+        "noise_dims": (lambda v: v >= 0, "be >= 0"),
+        "learning_starts": (lambda v: v >= 0, "be >= 0"),
+        "gamma": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
+    }
+    return [
+        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
+        for name, (is_valid, allowed) in rules.items()
+        if not is_valid(getattr(args, name))
+    ]
+
+
+def make_env(args: Args, evaluation: bool = False) -> gym.Env:
+    """Training env (sparse, possibly randomized) or evaluation env (dense, same noise)."""
+    if evaluation:
+        env = envs.make_eval_cartpole(noise=args.noise, noise_dims=args.noise_dims)
+    else:
+        env = envs.make_cartpole(args.sparsity, args.noise, args.noise_dims, args.randomize_rewards)
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+def layer_init(layer: nn.Linear) -> nn.Linear:
+    """Orthogonal weights, zero bias (SPEC 3)."""
+    nn.init.orthogonal_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
+class Encoder(nn.Module):
+    """phi: obs -> 50 -> 50 -> 50 -> 50, LeakyReLU between, no activation at the end."""
+
+    def __init__(self, obs_dim: int, feature_dim: int = 50, max_norm: Optional[float] = None):
+        super().__init__()
+        self.max_norm = max_norm
+        self.net = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, feature_dim)),
+            nn.LeakyReLU(),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
+            nn.LeakyReLU(),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
+            nn.LeakyReLU(),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        h = self.net(obs)
+        return h if self.max_norm is None else ball_normalize(h, self.max_norm)
+
+
+class QNetwork(nn.Module):
+    """One Q-head on [phi(s), a]: hidden-hidden ReLU MLP -> 1."""
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(
+            layer_init(nn.Linear(feature_dim + action_dim, hidden_dim)),
+            nn.ReLU(),
+            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            nn.ReLU(),
+            layer_init(nn.Linear(hidden_dim, 1)),
+        )
+
+    def forward(self, h: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([h, a], dim=1))
+
+
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+
+
+class Actor(nn.Module):
+    """Squashed Gaussian policy on phi(s): hidden-hidden ReLU -> mean, log sigma in [-10, 2]."""
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int = 256):
+        super().__init__()
+        self.trunk = nn.Sequential(
+            layer_init(nn.Linear(feature_dim, hidden_dim)),
+            nn.ReLU(),
+            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            nn.ReLU(),
+        )
+        self.fc_mean = layer_init(nn.Linear(hidden_dim, action_dim))
+        self.fc_logstd = layer_init(nn.Linear(hidden_dim, action_dim))
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = self.trunk(h)
+        log_std = torch.tanh(self.fc_logstd(x))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        return self.fc_mean(x), log_std
+
+    def get_action(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A reparameterized sample tanh(u), its log-probability (B, 1), and tanh(mean)."""
+        mean, log_std = self(h)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        x_t = normal.rsample()
+        action = torch.tanh(x_t)
+        # Change of variables for the tanh squashing (Haarnoja et al. 2018, appendix C).
+        log_prob = normal.log_prob(x_t) - torch.log(1 - action.pow(2) + 1e-6)
+        return action, log_prob.sum(1, keepdim=True), torch.tanh(mean)
+
+
+def ball_normalize(x: torch.Tensor, radius: float) -> torch.Tensor:
+    """Rescales the rows of x that lie outside the L2 ball of `radius` onto its surface.
+
+    Kemertas & Aumentado-Armstrong 2021: bounding the latent space by 0.5 / (1 - gamma) keeps
+    the learned bisimulation metric from diverging.
+    """
+    norm = x.norm(dim=-1, keepdim=True)
+    return x * torch.clamp(radius / norm.clamp_min(1e-12), max=1.0)
+
+
+class TransitionModel(nn.Module):
+    """Deterministic forward model T(h, a) -> h': Linear -> LayerNorm -> ReLU -> Linear (DBC)."""
+
+    def __init__(
+        self,
+        feature_dim: int,
+        action_dim: int,
+        hidden_dim: int = 512,
+        max_norm: Optional[float] = None,
+    ):
+        super().__init__()
+        self.max_norm = max_norm
+        self.net = nn.Sequential(
+            nn.Linear(feature_dim + action_dim, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, feature_dim),
+        )
+
+    def forward(self, h: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        next_h = self.net(torch.cat([h, a], dim=1))
+        return next_h if self.max_norm is None else ball_normalize(next_h, self.max_norm)
+
+
+class RewardDecoder(nn.Module):
+    """R(h') -> r: Linear -> LayerNorm -> ReLU -> Linear (DBC)."""
+
+    def __init__(self, feature_dim: int, hidden_dim: int = 512):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(feature_dim, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, 1),
+        )
+
+    def forward(self, next_h: torch.Tensor) -> torch.Tensor:
+        return self.net(next_h)
+
+
+def bisimulation_loss(
+    h: torch.Tensor,
+    rewards: torch.Tensor,
+    pred_next_h: torch.Tensor,
+    gamma: float,
+    perm: torch.Tensor,
+) -> torch.Tensor:
+    """DBC's loss (Zhang et al. 2021, eq. 4) in the elementwise Huber form of the reference code.
+
+    Pairs (i, perm(i)); per latent dimension k:
+        target_ik = H(r_i - r_j) + gamma * H(T(h_i, a_i)_k - T(h_j, a_j)_k)     (no gradient)
+        loss = mean_ik (H(h_ik - h_jk) - target_ik)^2,
+    with H the Huber (smooth L1) penalty. Gradient reaches both members of each pair of h.
+    """
+    with torch.no_grad():
+        reward_dist = F.smooth_l1_loss(rewards, rewards[perm], reduction="none")
+        transition_dist = F.smooth_l1_loss(pred_next_h, pred_next_h[perm], reduction="none")
+        target = reward_dist + gamma * transition_dist
+    z_dist = F.smooth_l1_loss(h, h[perm], reduction="none")
+    return (z_dist - target).pow(2).mean()
+
+
+def representation_losses(
+    data: dict[str, torch.Tensor],
+    encoder: Encoder,
+    transition_model: TransitionModel,
+    reward_decoder: RewardDecoder,
+    gamma: float,
+    perm: torch.Tensor,
+) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """DBC's bisimulation, forward-model and reward losses on a batch, and phi(s) of the batch."""
+    h = encoder(data["obs"])
+    with torch.no_grad():
+        next_h = encoder(data["next_obs"])
+    pred_next_h = transition_model(h, data["actions"])
+    transition_loss = 0.5 * (pred_next_h - next_h).pow(2).mean()
+    reward_loss = F.mse_loss(reward_decoder(pred_next_h), data["rewards"])
+    bisim_loss = bisimulation_loss(h, data["rewards"], pred_next_h.detach(), gamma, perm)
+    return {
+        "bisim_loss": bisim_loss,
+        "transition_loss": transition_loss,
+        "reward_loss": reward_loss,
+    }, h
+
+
+@torch.no_grad()
+def intrinsic_reward(
+    encoder: Encoder,
+    transition_model: TransitionModel,
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    next_obs: torch.Tensor,
+) -> torch.Tensor:
+    """2 * min(0.5 * mean_k (T(phi(s), a) - phi(s'))_k^2, 0.1), in [0, 0.2] (Kemertas et al. 2021)."""
+    error = 0.5 * (transition_model(encoder(obs), actions) - encoder(next_obs)).pow(2).mean(dim=1)
+    return 2.0 * error.clamp(max=0.1)
+
+
+class ReplayBuffer:
+    """Fixed-size FIFO of transitions in numpy arrays; ``sample`` returns torch tensors."""
+
+    def __init__(
+        self, capacity: int, obs_dim: int, action_dim: int, device: torch.device, seed: int
+    ):
+        self.capacity, self.device, self.size, self.pos = capacity, device, 0, 0
+        self.obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), dtype=np.float32)
+        self.actions = np.zeros((capacity, action_dim), dtype=np.float32)
+        self.rewards = np.zeros((capacity, 1), dtype=np.float32)
+        self.dones = np.zeros((capacity, 1), dtype=np.float32)
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, obs, next_obs, action, reward: float, done: bool) -> None:
+        i = self.pos
+        self.obs[i], self.next_obs[i], self.actions[i] = obs, next_obs, action
+        self.rewards[i, 0], self.dones[i, 0] = reward, float(done)
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        idx = self.rng.integers(0, self.size, size=batch_size)
+        fields = {
+            "obs": self.obs,
+            "next_obs": self.next_obs,
+            "actions": self.actions,
+            "rewards": self.rewards,
+            "dones": self.dones,
+        }
+        return {k: torch.as_tensor(v[idx], device=self.device) for k, v in fields.items()}
+
+
+def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
+    """Polyak averaging: target <- tau * online + (1 - tau) * target."""
+    with torch.no_grad():
+        for p, tp in zip(net.parameters(), target_net.parameters()):
+            tp.lerp_(p, tau)
+
+
+def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
+    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
+    values = {name: float(value.detach()) for name, value in losses.items()}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise FloatingPointError(
+                f"loss '{name}' became {value} at step {global_step}; stopping the run"
+            )
+    return values
+
+
+@torch.no_grad()
+def evaluate(
+    encoder: Encoder, actor: Actor, eval_envs: gym.vector.VectorEnv, seed: int, device
+) -> np.ndarray:
+    """Returns of one deterministic episode (action tanh(mean)) in each of the eval envs."""
+    obs, _ = eval_envs.reset(seed=seed)
+    returns = np.zeros(eval_envs.num_envs)
+    running = np.ones(eval_envs.num_envs, dtype=bool)
+    while running.any():
+        _, _, action = actor.get_action(encoder(torch.as_tensor(obs, device=device)))
+        obs, rewards, terminations, truncations, _ = eval_envs.step(action.cpu().numpy())
+        returns += rewards * running
+        running &= ~(terminations | truncations)
+    return returns
+
+
+def make_run_dir(args: Args) -> tuple[str, str]:
+    run_name = (
+        args.run_name or f"{envs.CARTPOLE_ID}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
+    return run_name, os.path.join(args.run_dir, run_name)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if errors := check_args(args):
+        sys.exit("error: " + "; ".join(errors))
+    run_name, run_path = make_run_dir(args)
+    writer = SummaryWriter(run_path)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
+    )
+
+    # Seeding (SPEC 1): python, numpy, torch, the envs and the action space.
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    env = make_env(args)
+    eval_envs = gym.vector.SyncVectorEnv(
+        [lambda: make_env(args, evaluation=True)] * args.eval_episodes
+    )
+    env.action_space.seed(args.seed)
+    obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
+
+    max_norm = 0.5 / (1 - args.gamma) if args.latent_constraint == "normalize" else None
+    encoder = Encoder(obs_dim, args.feature_dim, max_norm).to(device)
+    qf1 = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    qf2 = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    actor = Actor(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    encoder_target = Encoder(obs_dim, args.feature_dim, max_norm).to(device)
+    qf1_target = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    qf2_target = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    encoder_target.load_state_dict(encoder.state_dict())
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    # The encoder is trained by the critic loss (Kemertas & Aumentado-Armstrong 2021).
+    q_optimizer = optim.Adam(
+        [*encoder.parameters(), *qf1.parameters(), *qf2.parameters()], lr=args.q_lr
+    )
+    actor_optimizer = optim.Adam(actor.parameters(), lr=args.policy_lr)
+    target_entropy = -float(action_dim)
+    log_alpha = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)
+    alpha = log_alpha.detach().exp()
+    a_optimizer = optim.Adam([log_alpha], lr=args.alpha_lr)
+    # DBC: forward model and reward decoder; the representation loss has its own optimizers.
+    transition_model = TransitionModel(
+        args.feature_dim, action_dim, args.transition_hidden_dim, max_norm
+    ).to(device)
+    reward_decoder = RewardDecoder(args.feature_dim, args.transition_hidden_dim).to(device)
+    encoder_optimizer = optim.Adam(encoder.parameters(), lr=args.encoder_lr)
+    decoder_optimizer = optim.Adam(
+        [*transition_model.parameters(), *reward_decoder.parameters()], lr=args.decoder_lr
+    )
+    optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, decoder_optimizer]
+
+    rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
+    start_time = time.time()
+    num_updates, eval_count, last_eval, eval_history, episode_intrinsic = (
+        0,
+        0,
+        float("nan"),
+        [],
+        0.0,
+    )
+    logged: dict[str, float] = {}
+    progress = tqdm(
+        total=args.total_timesteps,
+        disable=None if args.progress_bar else True,
+        dynamic_ncols=True,
+        desc=run_name[:40],
+    )
+
+    obs, _ = env.reset(seed=args.seed)
+    for global_step in range(1, args.total_timesteps + 1):
+        # ALGO LOGIC: act (uniform random before learning starts)
+        if global_step <= args.learning_starts:
+            action = env.action_space.sample()
+        else:
+            with torch.no_grad():
+                action, _, _ = actor.get_action(
+                    encoder(torch.as_tensor(obs, device=device).unsqueeze(0))
+                )
+            action = action[0].cpu().numpy()
+        next_obs, reward, termination, truncation, info = env.step(action)
+        stored_reward = reward
+        if args.intrinsic_reward:
+            # DBC + ir: the forward model's error, computed at collection time (training only).
+            transition = [
+                torch.as_tensor(x, device=device).unsqueeze(0) for x in (obs, action, next_obs)
+            ]
+            bonus = intrinsic_reward(encoder, transition_model, *transition).item()
+            stored_reward, episode_intrinsic = reward + bonus, episode_intrinsic + bonus
+
+        # Time-limit ends are not terminal: the critic bootstraps through them (SPEC 3).
+        rb.add(obs, next_obs, action, stored_reward, termination)
+        obs = next_obs
+        if termination or truncation:
+            writer.add_scalar("charts/episodic_return", info["episode"]["r"], global_step)
+            writer.add_scalar("charts/episodic_length", info["episode"]["l"], global_step)
+            if args.intrinsic_reward:
+                writer.add_scalar(
+                    "charts/intrinsic_reward", episode_intrinsic / info["episode"]["l"], global_step
+                )
+                episode_intrinsic = 0.0
+            obs, _ = env.reset()
+
+        if global_step % 1000 == 0 and args.lr_decay != 1.0:
+            for optimizer in optimizers:
+                for group in optimizer.param_groups:
+                    group["lr"] *= args.lr_decay
+
+        # ALGO LOGIC: training (a burst of `learning_starts` updates, then 1 per step)
+        if global_step >= args.learning_starts:
+            for _ in range(args.learning_starts if global_step == args.learning_starts else 1):
+                num_updates += 1
+                data = rb.sample(args.batch_size)
+                with torch.no_grad():
+                    # Next action from the actor on the online phi(s'); target heads read the target encoder.
+                    next_actions, next_log_pi, _ = actor.get_action(encoder(data["next_obs"]))
+                    next_h_target = encoder_target(data["next_obs"])
+                    qf1_next_target = qf1_target(next_h_target, next_actions)
+                    qf2_next_target = qf2_target(next_h_target, next_actions)
+                    min_qf_next_target = (
+                        torch.min(qf1_next_target, qf2_next_target) - alpha * next_log_pi
+                    )
+                    next_q_value = (
+                        data["rewards"] + (1 - data["dones"]) * args.gamma * min_qf_next_target
+                    )
+
+                h = encoder(data["obs"])
+                qf1_a_values = qf1(h, data["actions"])
+                qf2_a_values = qf2(h, data["actions"])
+                qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+                qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+                qf_loss = qf1_loss + qf2_loss
+                q_optimizer.zero_grad()
+                qf_loss.backward()
+                q_optimizer.step()
+
+                # DBC: representation step, 0.5 * bisimulation + forward model + reward decoder.
+                perm = torch.randperm(args.batch_size, device=device)
+                repr_losses, h = representation_losses(
+                    data, encoder, transition_model, reward_decoder, args.gamma, perm
+                )
+                repr_loss = (
+                    args.bisim_coef * repr_losses["bisim_loss"]
+                    + repr_losses["transition_loss"]
+                    + repr_losses["reward_loss"]
+                )
+                encoder_optimizer.zero_grad()
+                decoder_optimizer.zero_grad()
+                repr_loss.backward()
+                encoder_optimizer.step()
+                decoder_optimizer.step()
+
+                if num_updates % args.policy_frequency == 0:
+                    with torch.no_grad():
+                        h_actor = encoder(data["obs"])  # the actor's input carries no gradient
+                    pi, log_pi, _ = actor.get_action(h_actor)
+                    min_qf_pi = torch.min(qf1(h_actor, pi), qf2(h_actor, pi))
+                    actor_loss = (alpha * log_pi - min_qf_pi).mean()
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+                    if args.autotune:
+                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+                        a_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        a_optimizer.step()
+                        alpha = log_alpha.detach().exp()
+
+                if num_updates % args.target_network_frequency == 0:
+                    soft_update(encoder, encoder_target, args.tau)
+                    soft_update(qf1, qf1_target, args.tau)
+                    soft_update(qf2, qf2_target, args.tau)
+
+                if num_updates % args.log_frequency == 0:
+                    losses = {
+                        "qf1_loss": qf1_loss,
+                        "qf2_loss": qf2_loss,
+                        "qf_loss": qf_loss / 2.0,
+                        "actor_loss": actor_loss,
+                    }
+                    if args.autotune:
+                        losses["alpha_loss"] = alpha_loss
+                    losses.update(repr_losses)
+                    logged = check_finite(losses, global_step)
+                    for name, value in logged.items():
+                        writer.add_scalar(f"losses/{name}", value, global_step)
+                    writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
+                    writer.add_scalar("losses/alpha", alpha.item(), global_step)
+                    writer.add_scalar(
+                        "charts/latent_norm", h.detach().norm(dim=1).mean().item(), global_step
+                    )
+                    writer.add_scalar(
+                        "charts/SPS", global_step / (time.time() - start_time), global_step
+                    )
+
+        if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
+            eval_returns = evaluate(
+                encoder,
+                actor,
+                eval_envs,
+                args.seed + 100_000 + eval_count * args.eval_episodes,
+                device,
+            )
+            eval_count += 1
+            last_eval = float(eval_returns.mean())
+            eval_history.append([global_step, last_eval])
+            writer.add_scalar("eval/episodic_return", last_eval, global_step)
+            writer.add_scalar("eval/episodic_return_std", float(eval_returns.std()), global_step)
+            progress.write(
+                f"step {global_step}: eval return {last_eval:.1f} ({eval_returns.std():.1f})"
+            )
+        progress.update(1)
+        if global_step % 500 == 0:
+            progress.set_postfix(
+                SPS=int(global_step / (time.time() - start_time)), eval=f"{last_eval:.1f}"
+            )
+
+    progress.close()
+    wall_time = time.time() - start_time
+    if args.save_model:
+        torch.save(
+            {
+                "encoder": encoder.state_dict(),
+                "qf1": qf1.state_dict(),
+                "qf2": qf2.state_dict(),
+                "actor": actor.state_dict(),
+                "transition_model": transition_model.state_dict(),
+                "reward_decoder": reward_decoder.state_dict(),
+            },
+            os.path.join(run_path, "model.pt"),
+        )
+    summary = {
+        "args": asdict(args),
+        "metrics": {
+            "final_eval_return": last_eval,
+            "final_eval_return_std": float(eval_returns.std()),
+            "best_eval_return": max(v for _, v in eval_history),
+            "num_updates": num_updates,
+            **{f"final_{k}": v for k, v in logged.items()},
+        },
+        "eval_curve": eval_history,
+        "wall_time": wall_time,
+        "sps": args.total_timesteps / wall_time,
+    }
+    with open(os.path.join(run_path, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    env.close()
+    eval_envs.close()
+    writer.close()
+    print(f"final eval return {last_eval:.1f}; {summary['sps']:.0f} steps/s; {run_path}")

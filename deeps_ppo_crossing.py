@@ -1,0 +1,775 @@
+"""PPO + RAPID, then DeePS state aggregation, on MiniGrid simple crossing: the paper's method.
+
+Paper: "Deep Policy Similarities" (DeePS), section "Crossing environment" (Table 5, DeePS row):
+"we first train the DeePS model with an additional RAPID loss for 1,000,000 timesteps to
+establish a strong baseline policy ... before applying state aggregation for the remaining
+500,000 timesteps". This script adds to `rapid_ppo.py` a forward model T(h, onehot a) trained
+from the start, a tanh projection psi, and from `--aggregation-start` on the DeePS loss (the
+policy similarity metric, Agarwal et al. 2021, with a total-variation policy distance) in place
+of RAPID's imitation. Spec: SPEC.md sections 1, 2.2, 6, 7 and 9.
+
+Run:
+    python deeps_ppo_crossing.py --seed 1
+    python deeps_ppo_crossing.py --total-timesteps 200000 --aggregation-start 150000 --num-envs 200000 --num-envs 4
+    tensorboard --logdir runs
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import torch.optim as optim
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (prefix of the run folder)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the envs)"""
+    torch_deterministic: bool = True
+    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
+    cuda: bool = True
+    """if toggled, a GPU is used when one is present"""
+    run_dir: str = "runs"
+    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
+    run_name: Optional[str] = None
+    """name of the run folder; default `<env>__<exp_name>__<seed>__<unix time>`"""
+    save_model: bool = False
+    """if toggled, the networks' state dicts are saved into the run folder"""
+    progress_bar: bool = True
+    """if toggled, a progress bar is shown when stderr is a terminal"""
+
+    # Algorithm (SPEC 6)
+    total_timesteps: int = 1_500_000
+    """total environment steps (over all envs)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate (constant)"""
+    num_envs: int = 1
+    """number of parallel training envs"""
+    num_steps: int = 128
+    """steps per env in each rollout"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """lambda of generalized advantage estimation"""
+    num_minibatches: int = 4
+    """minibatches per epoch"""
+    update_epochs: int = 4
+    """epochs over each rollout"""
+    norm_adv: bool = True
+    """if toggled, advantages are normalized per minibatch"""
+    clip_coef: float = 0.2
+    """surrogate clipping coefficient"""
+    clip_vloss: bool = True
+    """if toggled, the value loss is clipped like the policy (CleanRL)"""
+    ent_coef: float = 0.01
+    """entropy bonus coefficient"""
+    vf_coef: float = 0.5
+    """value loss coefficient"""
+    max_grad_norm: float = 0.5
+    """gradient clipping norm of the PPO update"""
+    hidden_dim: int = 64
+    """width of the two tanh layers of the encoder phi"""
+    train_return_window: int = 100
+    """charts/train_return is the mean return of this many last training episodes"""
+    eval_frequency: int = 50_000
+    """evaluate on the test layouts every this many steps (and at the end)"""
+    eval_episodes_per_layout: int = 10
+    """test episodes per test layout, all run as one batched vector env"""
+
+    # RAPID (SPEC 7)
+    ranking_buffer_size: int = 10_000
+    """capacity of the ranking buffer, in (observation, action) rows"""
+    return_score_coef: float = 1.0
+    """weight of the episode return in the episode score"""
+    local_score_coef: float = 0.1
+    """weight of the local score (distinct observations / length)"""
+    global_score_coef: float = 0.001
+    """weight of the global score (mean of 1 / sqrt(count) of the episode's observations)"""
+    imitation_steps: int = 5
+    """cross-entropy steps per finished episode (run after each PPO update)"""
+    imitation_batch_size: int = 256
+    """rows drawn uniformly with replacement from the ranking buffer per imitation step"""
+
+    # DeePS (SPEC 9)
+    aggregation_start: int = 1_000_000
+    """step at which RAPID's imitation stops and the DeePS loss starts"""
+    deeps_coef: float = 0.5
+    """weight of the DeePS loss added to the PPO loss"""
+    transition_coef: float = 1.0
+    """weight of the forward-model loss (trained from the start)"""
+    transition_hidden_dim: int = 512
+    """hidden width of the forward model"""
+    projection_dim: int = 32
+    """output width of the projection psi (the metric space is [-1, 1]^projection_dim)"""
+
+
+# Flags that must be > 0; check_args adds the range rules of the others.
+POSITIVE_ARGS = (
+    "total_timesteps",
+    "learning_rate",
+    "num_envs",
+    "num_steps",
+    "num_minibatches",
+    "update_epochs",
+    "hidden_dim",
+    "train_return_window",
+    "eval_frequency",
+    "eval_episodes_per_layout",
+    "ranking_buffer_size",
+    "imitation_batch_size",
+    "transition_hidden_dim",
+    "projection_dim",
+)
+
+
+def check_args(args: Args) -> list[str]:
+    """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
+    rules = {
+        "gamma": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        "gae_lambda": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        "clip_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "ent_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "vf_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "max_grad_norm": (lambda v: v > 0.0, "be > 0"),
+        "imitation_steps": (lambda v: v >= 0, "be >= 0"),
+        "return_score_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "local_score_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "global_score_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "aggregation_start": (lambda v: v >= 0, "be >= 0"),
+        "deeps_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
+        **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
+    }
+    errors = [
+        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
+        for name, (is_valid, allowed) in rules.items()
+        if not is_valid(getattr(args, name))
+    ]
+    if not errors and (args.num_envs * args.num_steps) % args.num_minibatches != 0:
+        errors.append("--num-minibatches must divide --num-envs x --num-steps")
+    return errors
+
+
+def make_env(layouts: tuple[int, ...]):
+    """A thunk for one crossing env drawing one of `layouts` at each reset."""
+
+    def thunk():
+        return gym.wrappers.RecordEpisodeStatistics(envs.make_crossing(layouts))
+
+    return thunk
+
+
+def make_vector_env(layouts: list[tuple[int, ...]]) -> gym.vector.SyncVectorEnv:
+    # Same-step autoreset: the obs after a final step is the next episode's first, and the
+    # final obs is in info["final_obs"]; no phantom transition crosses the boundary.
+    return gym.vector.SyncVectorEnv(
+        [make_env(layout) for layout in layouts],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+
+
+def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 0.0) -> nn.Linear:
+    """Orthogonal weights with gain `std`, constant bias (CleanRL)."""
+    nn.init.orthogonal_(layer.weight, std)
+    nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+class Agent(nn.Module):
+    """Encoder phi: 147 -> 64 -> 64 tanh, shared by the policy head (7) and the value head (1)."""
+
+    def __init__(self, obs_dim: int, num_actions: int, hidden_dim: int = 64):
+        super().__init__()
+        self.encoder = nn.Sequential(
+            layer_init(nn.Linear(obs_dim, hidden_dim)),
+            nn.Tanh(),
+            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            nn.Tanh(),
+        )
+        self.actor = layer_init(nn.Linear(hidden_dim, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(hidden_dim, 1), std=1.0)
+
+    def get_value(self, x: torch.Tensor) -> torch.Tensor:
+        return self.critic(self.encoder(x))
+
+    def get_action_and_value(self, x: torch.Tensor, action: Optional[torch.Tensor] = None):
+        """(action, log pi(action), entropy, value, phi(x)); samples an action if none is given.
+
+        The categorical distribution is written out (inverse-CDF sampling): constructing a
+        torch.distributions.Categorical costs more than the network at batch size 1.
+        """
+        h = self.encoder(x)
+        log_probs = self.actor(h).log_softmax(dim=-1)
+        probs = log_probs.exp()
+        if action is None:
+            uniform = torch.rand(probs.shape[0], 1, device=probs.device)
+            action = (probs.cumsum(dim=-1) < uniform).sum(dim=-1).clamp(max=probs.shape[1] - 1)
+        log_prob = log_probs.gather(1, action[:, None]).squeeze(1)
+        entropy = -(probs * log_probs).sum(dim=-1)
+        return action, log_prob, entropy, self.critic(h), h
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    episode_ends: torch.Tensor,
+    next_value: torch.Tensor,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalized advantage estimation (Schulman et al. 2016) over a (T, N) rollout.
+
+    episode_ends[t] is 1 where step t ended an episode (terminated or truncated): nothing is
+    bootstrapped across it. A truncated step's reward already holds gamma * V(final obs).
+    next_value is V of the observation after the last step. Returns (advantages, returns).
+    """
+    advantages = torch.zeros_like(rewards)
+    last_gae = torch.zeros_like(next_value)
+    for t in reversed(range(rewards.shape[0])):
+        next_values = next_value if t == rewards.shape[0] - 1 else values[t + 1]
+        nonterminal = 1.0 - episode_ends[t]
+        delta = rewards[t] + gamma * next_values * nonterminal - values[t]
+        last_gae = delta + gamma * gae_lambda * nonterminal * last_gae
+        advantages[t] = last_gae
+    return advantages, advantages + values
+
+
+@torch.no_grad()
+def evaluate(agent: Agent, eval_envs: gym.vector.VectorEnv, seed: int, device) -> np.ndarray:
+    """Return of the first episode of each eval env, actions sampled from the policy."""
+    obs, _ = eval_envs.reset(seed=seed)
+    returns = np.zeros(eval_envs.num_envs)
+    running = np.ones(eval_envs.num_envs, dtype=bool)
+    while running.any():
+        action, _, _, _, _ = agent.get_action_and_value(torch.as_tensor(obs, device=device))
+        obs, rewards, terminations, truncations, _ = eval_envs.step(action.cpu().numpy())
+        returns += rewards * running
+        running &= ~(terminations | truncations)
+    return returns
+
+
+class RankingBuffer:
+    """RAPID's ranking buffer (Zha et al. 2021): the best-scored (observation, action) rows.
+
+    An inserted episode scores S = w_R * R + w_local * local + w_global * global, with R its
+    return, local = distinct observations / length, and global = mean over its rows of
+    1 / sqrt(N(o)), N(o) counting o over every episode ever inserted (dropped ones included).
+    Rows of an episode share its score. At each insert all retained scores are recomputed (N
+    changed) and only the best `capacity` rows are kept (ties keep the older rows), so at most
+    the lowest-ranked retained episode is cut; its global score is then over its retained rows.
+    Observations are hashed once to 64-bit keys (a random linear hash of their integer codes,
+    so a collision has probability about 2^-60 per pair) and each distinct key gets a stable
+    id. Everything is vectorized with numpy: no Python loop over rows.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, coefs=(1.0, 0.1, 0.001), seed: int = 0):
+        self.capacity, self.coefs = capacity, coefs
+        self.rng = np.random.default_rng(seed)
+        self._obs = np.zeros((capacity, obs_dim), dtype=np.float32)  # storage slots
+        self._actions = np.zeros(capacity, dtype=np.int64)
+        self._used = np.zeros(capacity, dtype=bool)
+        # One entry per retained row, in insertion order.
+        self.slots = np.zeros(0, dtype=np.int64)
+        self.obs_ids = np.zeros(0, dtype=np.int64)
+        self.episode = np.zeros(0, dtype=np.int64)
+        self.returns = np.zeros(0)
+        self.local = np.zeros(0)
+        self.scores = np.zeros(0)
+        # Sorted observation keys, their stable ids, and N(o) by id.
+        self._keys = np.zeros(0, dtype=np.uint64)
+        self._hash_weights = (
+            np.random.default_rng(2021).integers(1, 2**63, obs_dim, dtype=np.uint64) * 2 + 1
+        )
+        self._key_ids = np.zeros(0, dtype=np.int64)
+        self.counts = np.zeros(0, dtype=np.int64)
+        self.num_episodes = 0
+
+    def __len__(self) -> int:
+        return len(self.slots)
+
+    def observation_ids(self, obs: np.ndarray) -> np.ndarray:
+        """Stable integer id of each observation row; unseen observations get new ids."""
+        keys = (obs.astype(np.int64).astype(np.uint64) * self._hash_weights).sum(
+            axis=1, dtype=np.uint64
+        )
+        unique, inverse = np.unique(keys, return_inverse=True)
+        pos = np.searchsorted(self._keys, unique)
+        known = pos < len(self._keys)
+        known[known] = self._keys[pos[known]] == unique[known]
+        new_ids = np.arange(len(self.counts), len(self.counts) + int((~known).sum()))
+        self._keys = np.insert(self._keys, pos[~known], unique[~known])
+        self._key_ids = np.insert(self._key_ids, pos[~known], new_ids)
+        self.counts = np.concatenate([self.counts, np.zeros(len(new_ids), dtype=np.int64)])
+        return self._key_ids[np.searchsorted(self._keys, unique)][inverse.ravel()]
+
+    def insert(self, obs: np.ndarray, actions: np.ndarray, episode_return: float) -> None:
+        """Adds one finished episode, recomputes every score and keeps the best rows."""
+        ids = self.observation_ids(obs)
+        np.add.at(self.counts, ids, 1)
+        if len(self.slots) + len(ids) > len(self._obs):  # room for the episode before the cut
+            grow = len(self.slots) + len(ids) - len(self._obs)
+            self._obs = np.concatenate(
+                [self._obs, np.zeros((grow, self._obs.shape[1]), np.float32)]
+            )
+            self._actions = np.concatenate([self._actions, np.zeros(grow, dtype=np.int64)])
+            self._used = np.concatenate([self._used, np.zeros(grow, dtype=bool)])
+        slots = np.flatnonzero(~self._used)[: len(ids)]
+        self._obs[slots], self._actions[slots], self._used[slots] = obs, actions, True
+        n = len(ids)
+        self.slots = np.concatenate([self.slots, slots])
+        self.obs_ids = np.concatenate([self.obs_ids, ids])
+        self.episode = np.concatenate([self.episode, np.full(n, self.num_episodes)])
+        self.returns = np.concatenate([self.returns, np.full(n, float(episode_return))])
+        self.local = np.concatenate([self.local, np.full(n, len(np.unique(ids)) / n)])
+        self.num_episodes += 1
+        # Global score per retained episode: rows are grouped by episode in insertion order.
+        starts = np.flatnonzero(np.r_[True, self.episode[1:] != self.episode[:-1]])
+        lengths = np.diff(np.r_[starts, len(self.episode)])
+        novelty = np.add.reduceat(1.0 / np.sqrt(self.counts[self.obs_ids]), starts) / lengths
+        w_return, w_local, w_global = self.coefs
+        self.scores = (
+            w_return * self.returns + w_local * self.local + w_global * np.repeat(novelty, lengths)
+        )
+        if len(self.scores) > self.capacity:
+            keep = np.sort(np.argsort(-self.scores, kind="stable")[: self.capacity])
+            self._used[np.setdiff1d(self.slots, self.slots[keep], assume_unique=True)] = False
+            for name in ("slots", "obs_ids", "episode", "returns", "local", "scores"):
+                setattr(self, name, getattr(self, name)[keep])
+
+    def sample(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
+        """`batch_size` rows drawn uniformly with replacement: (observations, actions)."""
+        slots = self.slots[self.rng.integers(0, len(self.slots), size=batch_size)]
+        return self._obs[slots], self._actions[slots]
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self._obs[self.slots]
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self._actions[self.slots]
+
+
+def imitation_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """RAPID's behaviour cloning: cross-entropy -mean log pi(a|o) on ranking-buffer rows."""
+    _, logprob, _, _, _ = agent.get_action_and_value(obs, actions)
+    return -logprob.mean()
+
+
+class TransitionModel(nn.Module):
+    """Deterministic forward model T(h, onehot a) -> h': Linear -> LayerNorm -> ReLU -> Linear."""
+
+    def __init__(self, feature_dim: int, num_actions: int, hidden_dim: int = 512):
+        super().__init__()
+        self.num_actions = num_actions
+        self.net = nn.Sequential(
+            nn.Linear(feature_dim + num_actions, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, feature_dim),
+        )
+
+    def forward(self, h: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        onehot = F.one_hot(actions, self.num_actions).to(h.dtype)
+        return self.net(torch.cat([h, onehot], dim=1))
+
+
+class Projection(nn.Module):
+    """psi(h) = tanh(LayerNorm(Linear(h))): the bounded metric space of DeePS, [-1, 1]^32."""
+
+    def __init__(self, feature_dim: int, projection_dim: int = 32):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(feature_dim, projection_dim),
+            nn.LayerNorm(projection_dim),
+            nn.Tanh(),
+        )
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.net(h)
+
+
+def total_variation(probs_i: torch.Tensor, probs_j: torch.Tensor) -> torch.Tensor:
+    """Policy distance D_ij = 1/2 sum_a |pi(a|s_i) - pi(a|s_j)|, in [0, 1]."""
+    return 0.5 * (probs_i - probs_j).abs().sum(dim=-1)
+
+
+def latent_distance(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """d(u, v) = mean_k |u_k - v_k|, the distance of the metric space."""
+    return (u - v).abs().mean(dim=-1)
+
+
+def expected_next_distance(
+    probs_i: torch.Tensor, probs_j: torch.Tensor, next_z_i: torch.Tensor, next_z_j: torch.Tensor
+) -> torch.Tensor:
+    """W_ij = sum_a sum_b pi(a|s_i) pi(b|s_j) d(z'_ia, z'_jb), next_z of shape (B, A, K).
+
+    The expected distance under independent sampling of the two policies' actions (MICo's
+    coupling, an upper bound on W1), not the distance of the policy-weighted means (SPEC 9).
+    """
+    pair_dist = latent_distance(next_z_i[:, :, None, :], next_z_j[:, None, :, :])  # (B, A, A)
+    return torch.einsum("ba,bc,bac->b", probs_i, probs_j, pair_dist)
+
+
+def next_latents(transition_model: TransitionModel, projection: Projection, h: torch.Tensor):
+    """z'_ia = psi(T(h_i, a)) for every action a: shape (B, A, K)."""
+    batch, num_actions = h.shape[0], transition_model.num_actions
+    all_actions = torch.arange(num_actions, device=h.device).repeat(batch)
+    next_h = transition_model(h.repeat_interleave(num_actions, dim=0), all_actions)
+    return projection(next_h).view(batch, num_actions, -1)
+
+
+def deeps_loss(
+    z: torch.Tensor, next_z: torch.Tensor, probs: torch.Tensor, gamma: float, perm: torch.Tensor
+) -> torch.Tensor:
+    """DeePS's loss on pairs (i, j = perm(i)), the PSM recursion (Agarwal et al. 2021):
+
+    target_ij = (1 - gamma) * D_ij + gamma * W_ij     (no gradient)
+    loss = mean_i (d(z_i, z_j) - target_ij)^2,   z = psi(phi(s)).
+    """
+    with torch.no_grad():
+        policy_dist = total_variation(probs, probs[perm])
+        next_dist = expected_next_distance(probs, probs[perm], next_z, next_z[perm])
+        target = (1 - gamma) * policy_dist + gamma * next_dist
+    return (latent_distance(z, z[perm]) - target).pow(2).mean()
+
+
+def representation_losses(
+    h: torch.Tensor,
+    next_h: torch.Tensor,
+    actions: torch.Tensor,
+    probs: torch.Tensor,
+    transition_model: TransitionModel,
+    projection: Projection,
+    gamma: float,
+    perm: torch.Tensor,
+    aggregating: bool,
+) -> dict[str, torch.Tensor]:
+    """Forward-model loss (always) and DeePS loss (from the switch on) on a minibatch.
+
+    next_h and probs (the policy at h) carry no gradient. Also returns the mean policy distance.
+    """
+    pred_next_h = transition_model(h, actions)
+    losses = {"transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean()}
+    if aggregating:
+        with torch.no_grad():
+            next_z = next_latents(transition_model, projection, h)
+        losses["deeps_loss"] = deeps_loss(projection(h), next_z, probs, gamma, perm)
+    losses["policy_distance"] = total_variation(probs, probs[perm]).mean()
+    return losses
+
+
+def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
+    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
+    values = {name: float(value.detach()) for name, value in losses.items()}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise FloatingPointError(
+                f"loss '{name}' became {value} at step {global_step}; stopping the run"
+            )
+    return values
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if errors := check_args(args):
+        sys.exit("error: " + "; ".join(errors))
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size = batch_size // args.num_minibatches
+    num_iterations = math.ceil(args.total_timesteps / batch_size)
+    run_name = (
+        args.run_name or f"{envs.CROSSING_ID}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    )
+    run_path = os.path.join(args.run_dir, run_name)
+    writer = SummaryWriter(run_path)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
+    )
+
+    # Seeding (SPEC 1): python, numpy, torch, the envs and the action space.
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
+    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes_per_layout)]
+    eval_envs = make_vector_env(test_layouts)
+    train_envs.action_space.seed(args.seed)
+    obs_dim = train_envs.single_observation_space.shape[0]
+    num_actions = train_envs.single_action_space.n
+
+    agent = Agent(obs_dim, num_actions, args.hidden_dim).to(device)
+    # DeePS: forward model and projection, trained with the agent by one optimizer.
+    transition_model = TransitionModel(args.hidden_dim, num_actions, args.transition_hidden_dim)
+    projection = Projection(args.hidden_dim, args.projection_dim)
+    transition_model, projection = transition_model.to(device), projection.to(device)
+    params = [*agent.parameters(), *transition_model.parameters(), *projection.parameters()]
+    optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5)
+    # RAPID: ranking buffer, fed with each finished episode's (observation, action) rows.
+    coefs = (args.return_score_coef, args.local_score_coef, args.global_score_coef)
+    ranking_buffer = RankingBuffer(args.ranking_buffer_size, obs_dim, coefs, args.seed)
+    episode_obs = [[] for _ in range(args.num_envs)]
+    episode_actions = [[] for _ in range(args.num_envs)]
+
+    # Rollout storage; next_obs_buf keeps each step's real next observation (final obs at ends).
+    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
+    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
+    logprobs = torch.zeros((args.num_steps, args.num_envs), device=device)
+    rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
+    episode_ends = torch.zeros((args.num_steps, args.num_envs), device=device)
+    values = torch.zeros((args.num_steps, args.num_envs), device=device)
+    # The representation losses need each step's real next observation (the final one at ends).
+    next_obs_buf = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
+
+    global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
+    train_returns: deque[float] = deque(maxlen=args.train_return_window)
+    eval_history, train_history, logged = [], [], {}
+    start_time = time.time()
+    progress = tqdm(
+        total=num_iterations * batch_size,
+        disable=None if args.progress_bar else True,
+        dynamic_ncols=True,
+        desc=run_name[:40],
+    )
+    next_obs_np, _ = train_envs.reset(seed=args.seed)
+    next_obs = torch.as_tensor(next_obs_np, device=device)
+
+    for iteration in range(1, num_iterations + 1):
+        finished_episodes = 0
+        # DeePS: RAPID (imitation, ranking) until the switch, state aggregation after it.
+        aggregating = global_step >= args.aggregation_start
+        for step in range(args.num_steps):
+            global_step += args.num_envs
+            obs[step] = next_obs
+            with torch.no_grad():
+                action, logprob, _, value, _ = agent.get_action_and_value(next_obs)
+            values[step] = value.flatten()
+            actions[step], logprobs[step] = action, logprob
+            obs_np, action_np = next_obs_np, action.cpu().numpy()
+            next_obs_np, reward, terminations, truncations, infos = train_envs.step(action_np)
+            for i in range(args.num_envs):
+                episode_obs[i].append(obs_np[i])
+                episode_actions[i].append(action_np[i])
+            ended = terminations | truncations
+            reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
+            real_next_obs = next_obs_np.copy()
+            if ended.any():
+                real_next_obs[ended] = np.stack(infos["final_obs"][ended])
+            next_obs_buf[step] = torch.as_tensor(real_next_obs, device=device)
+            if truncations.any():
+                # Truncation is not terminal: bootstrap from the value of the final observation.
+                final_obs = torch.as_tensor(
+                    np.stack(infos["final_obs"][truncations]), device=device
+                )
+                with torch.no_grad():
+                    final_values = agent.get_value(final_obs).flatten()
+                reward[torch.as_tensor(truncations, device=device)] += args.gamma * final_values
+            rewards[step] = reward
+            episode_ends[step] = torch.as_tensor(ended, dtype=torch.float32, device=device)
+            next_obs = torch.as_tensor(next_obs_np, device=device)
+            for i in np.flatnonzero(ended):
+                episode = infos["final_info"]["episode"]
+                num_episodes += 1
+                train_returns.append(float(episode["r"][i]))
+                writer.add_scalar("charts/episodic_return", float(episode["r"][i]), global_step)
+                writer.add_scalar("charts/episodic_length", int(episode["l"][i]), global_step)
+                # RAPID: rank the finished episode into the buffer (before the switch only).
+                if not aggregating:
+                    ranking_buffer.insert(
+                        np.stack(episode_obs[i]),
+                        np.array(episode_actions[i]),
+                        float(episode["r"][i]),
+                    )
+                    finished_episodes += 1
+                episode_obs[i], episode_actions[i] = [], []
+
+        # ALGO LOGIC: advantages (GAE); no bootstrap across episode ends.
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).flatten()
+            advantages, returns = compute_gae(
+                rewards, values, episode_ends, next_value, args.gamma, args.gae_lambda
+            )
+        b_obs = obs.reshape((-1, obs_dim))
+        b_next_obs = next_obs_buf.reshape((-1, obs_dim))
+        b_logprobs, b_actions = logprobs.reshape(-1), actions.reshape(-1)
+        b_advantages, b_returns, b_values = (
+            advantages.reshape(-1),
+            returns.reshape(-1),
+            values.reshape(-1),
+        )
+
+        # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
+        b_inds = np.arange(batch_size)
+        clipfracs = []
+        for _epoch in range(args.update_epochs):
+            np.random.shuffle(b_inds)
+            for start in range(0, batch_size, minibatch_size):
+                mb_inds = b_inds[start : start + minibatch_size]
+                _, newlogprob, entropy, newvalue, h = agent.get_action_and_value(
+                    b_obs[mb_inds], b_actions[mb_inds]
+                )
+                logratio = newlogprob - b_logprobs[mb_inds]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    old_approx_kl = (-logratio).mean()
+                    approx_kl = ((ratio - 1) - logratio).mean()
+                    clipfracs.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
+                mb_advantages = b_advantages[mb_inds]
+                if args.norm_adv:
+                    mb_advantages = (mb_advantages - mb_advantages.mean()) / (
+                        mb_advantages.std() + 1e-8
+                    )
+                pg_loss1 = -mb_advantages * ratio
+                pg_loss2 = -mb_advantages * torch.clamp(
+                    ratio, 1 - args.clip_coef, 1 + args.clip_coef
+                )
+                pg_loss = torch.max(pg_loss1, pg_loss2).mean()
+                newvalue = newvalue.view(-1)
+                if args.clip_vloss:
+                    v_loss_unclipped = (newvalue - b_returns[mb_inds]) ** 2
+                    v_clipped = b_values[mb_inds] + torch.clamp(
+                        newvalue - b_values[mb_inds], -args.clip_coef, args.clip_coef
+                    )
+                    v_loss_clipped = (v_clipped - b_returns[mb_inds]) ** 2
+                    v_loss = 0.5 * torch.max(v_loss_unclipped, v_loss_clipped).mean()
+                else:
+                    v_loss = 0.5 * ((newvalue - b_returns[mb_inds]) ** 2).mean()
+                entropy_loss = entropy.mean()
+                loss = pg_loss - args.ent_coef * entropy_loss + v_loss * args.vf_coef
+                # DeePS: forward model always; the DeePS loss once aggregating.
+                with torch.no_grad():
+                    next_h = agent.encoder(b_next_obs[mb_inds])
+                    probs = torch.softmax(agent.actor(h), dim=-1)
+                perm = torch.randperm(len(mb_inds), device=device)
+                repr_losses = representation_losses(
+                    h,
+                    next_h,
+                    b_actions[mb_inds],
+                    probs,
+                    transition_model,
+                    projection,
+                    args.gamma,
+                    perm,
+                    aggregating,
+                )
+                loss = loss + args.transition_coef * repr_losses["transition_loss"]
+                if aggregating:
+                    loss = loss + args.deeps_coef * repr_losses["deeps_loss"]
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                optimizer.step()
+
+        # RAPID: imitate the ranking buffer, `imitation_steps` per finished episode (no clipping).
+        for _ in range(args.imitation_steps * finished_episodes):
+            rows_obs, rows_actions = ranking_buffer.sample(args.imitation_batch_size)
+            il_loss = imitation_loss(
+                agent,
+                torch.as_tensor(rows_obs, device=device),
+                torch.as_tensor(rows_actions, device=device),
+            )
+            optimizer.zero_grad()
+            il_loss.backward()
+            optimizer.step()
+
+        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        var_y = np.var(y_true)
+        explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
+        losses = {
+            "value_loss": v_loss,
+            "policy_loss": pg_loss,
+            "entropy": entropy_loss,
+            "old_approx_kl": old_approx_kl,
+            "approx_kl": approx_kl,
+            **repr_losses,
+        }
+        if finished_episodes and args.imitation_steps:
+            losses["imitation_loss"] = il_loss
+        logged = check_finite(losses, global_step)
+        writer.add_scalar("charts/policy_distance", logged.pop("policy_distance"), global_step)
+        writer.add_scalar("charts/phase", float(aggregating), global_step)
+        for name, value in logged.items():
+            writer.add_scalar(f"losses/{name}", value, global_step)
+        writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
+        writer.add_scalar("losses/explained_variance", explained_var, global_step)
+        writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
+        writer.add_scalar("charts/SPS", global_step / (time.time() - start_time), global_step)
+        if train_returns:
+            writer.add_scalar("charts/train_return", np.mean(train_returns), global_step)
+        if len(ranking_buffer):
+            writer.add_scalar(
+                "charts/ranking_buffer_score", ranking_buffer.scores.mean(), global_step
+            )
+
+        if global_step >= next_eval or iteration == num_iterations:
+            test_returns = evaluate(agent, eval_envs, args.seed + 100_000 + global_step, device)
+            while next_eval <= global_step:
+                next_eval += args.eval_frequency
+            last_test = float(test_returns.mean())
+            train_return = float(np.mean(train_returns)) if train_returns else float("nan")
+            eval_history.append([global_step, last_test])
+            train_history.append([global_step, train_return])
+            writer.add_scalar("eval/test_return", last_test, global_step)
+            writer.add_scalar("eval/test_return_std", float(test_returns.std()), global_step)
+            progress.write(f"step {global_step}: train {train_return:.3f}, test {last_test:.3f}")
+        progress.update(batch_size)
+        progress.set_postfix(
+            SPS=int(global_step / (time.time() - start_time)),
+            train=f"{np.mean(train_returns) if train_returns else float('nan'):.3f}",
+            test=f"{last_test:.3f}",
+        )
+
+    progress.close()
+    wall_time = time.time() - start_time
+    if args.save_model:
+        models = {"agent": agent, "transition_model": transition_model, "projection": projection}
+        torch.save(
+            {k: m.state_dict() for k, m in models.items()}, os.path.join(run_path, "model.pt")
+        )
+    summary = {
+        "args": asdict(args),
+        "metrics": {
+            "final_train_return": float(np.mean(train_returns)) if train_returns else float("nan"),
+            "final_test_return": last_test,
+            "final_test_return_std": float(test_returns.std()),
+            "num_episodes": num_episodes,
+            **{f"final_{k}": v for k, v in logged.items()},
+        },
+        "eval_curve": eval_history,
+        "train_curve": train_history,
+        "wall_time": wall_time,
+        "sps": global_step / wall_time,
+    }
+    with open(os.path.join(run_path, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    train_envs.close()
+    eval_envs.close()
+    writer.close()
+    print(
+        f"final train {summary['metrics']['final_train_return']:.3f}, test {last_test:.3f}; "
+        f"{summary['sps']:.0f} steps/s; {run_path}"
+    )

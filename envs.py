@@ -1,0 +1,228 @@
+"""Environments shared by every DeePS script (SPEC section 2).
+
+* ``NoisySparseCartPole-v0``: the classic cart-pole with a continuous force, a sparse reward
+  region of relative size ``sparsity`` (Kemertas & Aumentado-Armstrong 2021), ``noise_dims``
+  extra observation dimensions of i.i.d. N(0, noise^2) noise and, optionally, randomized
+  rewards (paper, "Noisy cartpole with randomized rewards"). Importing this module registers it.
+* MiniGrid simple crossing (``MiniGrid-SimpleCrossingS9N1-v0``) with the paper's 10 training and
+  3 unseen test layouts, and the flattened 147-value egocentric observation used by RAPID.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid ids with gymnasium)
+import numpy as np
+from gymnasium import spaces
+
+# ---------------------------------------------------------------------------------------------
+# 2.1 Noisy sparse cart-pole
+# ---------------------------------------------------------------------------------------------
+
+CARTPOLE_ID = "NoisySparseCartPole-v0"
+CARTPOLE_MAX_STEPS = 200
+
+
+class NoisySparseCartPoleEnv(gym.Env):
+    """Cart-pole with a continuous action in [-1, 1] (force 30·a), sparse reward and noise dims.
+
+    The reward is 1 while |x| <= 2.4·sparsity and |theta| <= 12°·sparsity, else 0; as in the
+    reference environment the terminating step pays 1 too. With ``randomize_rewards`` every
+    rewarded step pays u ~ U(0.5, 1.5) instead of 1. The observation is the 4 state values
+    followed by ``noise_dims`` values of fresh N(0, noise^2) noise at every reset and step.
+    """
+
+    metadata = {"render_modes": []}
+
+    gravity = 9.8
+    masscart = 1.0
+    masspole = 0.1
+    length = 0.5  # half the pole's length
+    force_mag = 30.0
+    tau = 0.02  # Euler step, seconds
+    x_threshold = 2.4
+    theta_threshold_radians = 12 * 2 * math.pi / 360
+
+    def __init__(
+        self,
+        sparsity: float = 0.01,
+        noise: float = 0.0,
+        noise_dims: int = 8,
+        randomize_rewards: bool = False,
+    ):
+        if not (isinstance(sparsity, (int, float)) and 0.0 < sparsity <= 1.0):
+            raise ValueError(f"sparsity must lie in (0, 1], got {sparsity!r}")
+        if not (isinstance(noise, (int, float)) and noise >= 0.0 and math.isfinite(noise)):
+            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        if not (isinstance(noise_dims, (int, np.integer)) and noise_dims >= 0):
+            raise ValueError(f"noise_dims must be an integer >= 0, got {noise_dims!r}")
+        self.sparsity = float(sparsity)
+        self.noise = float(noise)
+        self.noise_dims = int(noise_dims)
+        self.randomize_rewards = bool(randomize_rewards)
+
+        high = np.array(
+            [self.x_threshold * 2, np.inf, self.theta_threshold_radians * 2, np.inf]
+            + [np.inf] * self.noise_dims,
+            dtype=np.float32,
+        )
+        self.observation_space = spaces.Box(-high, high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.state: np.ndarray | None = None
+        self._terminated = False
+
+    def _observation(self) -> np.ndarray:
+        noise = (
+            self.np_random.normal(0.0, self.noise, size=self.noise_dims)
+            if self.noise > 0
+            else np.zeros(self.noise_dims)
+        )
+        return np.concatenate([self.state, noise]).astype(np.float32)
+
+    def _in_reward_region(self, x: float, theta: float) -> bool:
+        return (
+            abs(x) <= self.x_threshold * self.sparsity
+            and abs(theta) <= self.theta_threshold_radians * self.sparsity
+        )
+
+    def step(self, action):
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        force = self.force_mag * float(
+            np.clip(np.asarray(action, dtype=np.float64).reshape(-1)[0], -1.0, 1.0)
+        )
+        x, x_dot, theta, theta_dot = self.state
+        # Classic cart-pole equations (Barto, Sutton & Anderson 1983; gym's CartPoleEnv), Euler step.
+        total_mass = self.masspole + self.masscart
+        polemass_length = self.masspole * self.length
+        costheta, sintheta = math.cos(theta), math.sin(theta)
+        temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * costheta**2 / total_mass)
+        )
+        xacc = temp - polemass_length * thetaacc * costheta / total_mass
+        x = x + self.tau * x_dot
+        x_dot = x_dot + self.tau * xacc
+        theta = theta + self.tau * theta_dot
+        theta_dot = theta_dot + self.tau * thetaacc
+        self.state = np.array([x, x_dot, theta, theta_dot], dtype=np.float64)
+
+        terminated = bool(abs(x) > self.x_threshold or abs(theta) > self.theta_threshold_radians)
+        # The reference environment pays 1 on the terminating step ("fall at once" local optimum).
+        rewarded = terminated or self._in_reward_region(x, theta)
+        reward = 1.0 if rewarded else 0.0
+        if rewarded and self.randomize_rewards:
+            reward = float(self.np_random.uniform(0.5, 1.5))
+        return self._observation(), reward, terminated, False, {}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.state = self.np_random.uniform(-0.05, 0.05, size=4)
+        return self._observation(), {}
+
+
+gym.register(
+    id=CARTPOLE_ID,
+    entry_point=NoisySparseCartPoleEnv,
+    max_episode_steps=CARTPOLE_MAX_STEPS,
+)
+
+
+def make_cartpole(
+    sparsity: float = 0.01, noise: float = 0.0, noise_dims: int = 8, randomize_rewards: bool = False
+) -> gym.Env:
+    """The training env: ``NoisySparseCartPole-v0`` with a 200-step time limit."""
+    return gym.make(
+        CARTPOLE_ID,
+        sparsity=sparsity,
+        noise=noise,
+        noise_dims=noise_dims,
+        randomize_rewards=randomize_rewards,
+    )
+
+
+def make_eval_cartpole(noise: float = 0.0, noise_dims: int = 8) -> gym.Env:
+    """The evaluation env of a run: same noise, dense reward (sparsity 1), no randomization."""
+    return make_cartpole(sparsity=1.0, noise=noise, noise_dims=noise_dims, randomize_rewards=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# 2.2 MiniGrid simple crossing
+# ---------------------------------------------------------------------------------------------
+
+CROSSING_ID = "MiniGrid-SimpleCrossingS9N1-v0"
+# A layout is fixed by the reset seed; seeds 10 and 11 repeat the layouts of 2 and 0.
+TRAIN_LAYOUTS: tuple[int, ...] = tuple(range(10))
+TEST_LAYOUTS: tuple[int, ...] = (12, 13, 14)
+CROSSING_OBS_DIM = 7 * 7 * 3
+
+
+class FlatImageObservation(gym.ObservationWrapper):
+    """The 7x7x3 egocentric view as 147 float32 values (raw integer codes, as in RAPID)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.observation_space = spaces.Box(0.0, 255.0, shape=(CROSSING_OBS_DIM,), dtype=np.float32)
+
+    def observation(self, observation):
+        return observation["image"].reshape(-1).astype(np.float32)
+
+
+class LayoutSampler(gym.Wrapper):
+    """Draws one of ``layouts`` uniformly at every reset and generates it with that seed.
+
+    ``reset(seed=s)`` seeds the draw (not the layout); later resets continue the same stream.
+    ``options={"layout": k}`` forces layout k (it must be one of ``layouts``).
+    """
+
+    def __init__(self, env: gym.Env, layouts: Sequence[int]):
+        super().__init__(env)
+        layouts = tuple(int(k) for k in layouts)
+        if len(layouts) == 0:
+            raise ValueError("layouts must name at least one layout seed, got an empty set")
+        if any(k < 0 for k in layouts):
+            raise ValueError(f"layouts must be seeds >= 0, got {layouts}")
+        self.layouts = layouts
+        self._rng = np.random.default_rng()
+        self.layout: int | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        options = dict(options or {})
+        if "layout" in options:
+            layout = int(options.pop("layout"))
+            if layout not in self.layouts:
+                raise ValueError(f"layout must be one of {self.layouts}, got {layout}")
+        else:
+            layout = self.layouts[int(self._rng.integers(len(self.layouts)))]
+        self.layout = layout
+        obs, info = self.env.reset(seed=layout, options=options or None)
+        info["layout"] = layout
+        return obs, info
+
+
+def make_crossing(layouts: Sequence[int] = TRAIN_LAYOUTS) -> gym.Env:
+    """Simple crossing on the given layout seeds, flat 147-value observation, 324-step limit.
+
+    The reward is MiniGrid's 1 - 0.9·t/324 on reaching the goal, 0 otherwise.
+    """
+    layouts = tuple(layouts)
+    if len(layouts) == 0:
+        raise ValueError("layouts must name at least one layout seed, got an empty set")
+    env = gym.make(CROSSING_ID)
+    env = FlatImageObservation(env)
+    return LayoutSampler(env, layouts)
+
+
+def layout_fingerprint(env: gym.Env) -> bytes:
+    """Bytes that identify the current crossing layout (grid, agent position and direction)."""
+    base = env.unwrapped
+    return (
+        base.grid.encode().tobytes()
+        + bytes(int(v) for v in base.agent_pos)
+        + bytes([int(base.agent_dir)])
+    )

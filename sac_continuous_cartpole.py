@@ -134,7 +134,7 @@ def check_args(args: Args) -> list[str]:
         "noise": (lambda v: 0.0 <= v < math.inf, "be a finite number >= 0"),
         "noise_dims": (lambda v: v >= 0, "be >= 0"),
         "learning_starts": (lambda v: v >= 0, "be >= 0"),
-        "gamma": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
         "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
     }
@@ -356,6 +356,7 @@ if __name__ == "__main__":
     start_time = time.time()
     num_updates, eval_count, last_eval, eval_history = 0, 0, float("nan"), []
     logged: dict[str, float] = {}
+    actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
     progress = tqdm(
         total=args.total_timesteps,
         disable=None if args.progress_bar else True,

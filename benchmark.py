@@ -1,0 +1,471 @@
+"""Reproduce the DeePS paper's three experiments: run the grids, then tabulate and plot them.
+
+Experiments (SPEC.md section 10; paper Tables 2, 3 and 5):
+  sparse-cartpole       SAC, DBC, DBC+ir, DeePS, DeePS+ir and the DeePS latent-constraint
+                        ablation (none, normalize, normalize+ir), over the noise grid
+  randomized-cartpole   SAC, DBC, DeePS with randomized rewards (experiment-2 settings)
+  crossing              PPO, RAPID, DBC, DeePS on MiniGrid simple crossing (train / test)
+
+Usage:
+    python benchmark.py run --experiment randomized-cartpole --seeds 2 --workers 2
+    python benchmark.py run --experiment crossing --seeds 5 --workers 8 --dry-run
+    python benchmark.py report --experiment randomized-cartpole
+
+`run` starts each script invocation of the grid on a pool of worker processes (one torch
+thread each), writes each run's output to `<root>/<experiment>/logs/<run>.log`, skips runs
+whose `summary.json` exists (an interrupted sweep resumes) and lists failed runs at the end.
+`report` reads the runs' summaries and TensorBoard event files and writes
+`results/<experiment>.md` (mean (std) table in the paper's layout, interquartile mean with a
+95% stratified-bootstrap interval) and `results/<experiment>.png` (curves, 95% CI bands).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import tyro
+from tqdm import tqdm
+
+PROJECT_DIR = Path(__file__).resolve().parent
+Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing"]
+NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
+RANDOMIZED_FLAGS = (
+    "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
+)
+
+# method -> (label in the tables, script, extra flags), in the paper's row order.
+METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
+    "sparse-cartpole": {
+        "sac": ("SAC", "sac_continuous_cartpole.py", ""),
+        "dbc": ("DBC", "dbc_sac.py", ""),
+        "dbc-ir": ("DBC w/ ir", "dbc_sac.py", "--intrinsic-reward"),
+        "deeps": ("DeePS", "deeps_sac.py", ""),
+        "deeps-ir": ("DeePS w/ ir", "deeps_sac.py", "--intrinsic-reward"),
+        "deeps-none": ("DeePS, no constraint", "deeps_sac.py", "--latent-constraint none"),
+        "deeps-normalize": ("DeePS, normalize", "deeps_sac.py", "--latent-constraint normalize"),
+        "deeps-normalize-ir": (
+            "DeePS, normalize w/ ir",
+            "deeps_sac.py",
+            "--latent-constraint normalize --intrinsic-reward",
+        ),
+    },
+    "randomized-cartpole": {
+        "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
+        "dbc": ("DBC", "dbc_sac.py", RANDOMIZED_FLAGS),
+        "deeps": ("DeePS", "deeps_sac.py", RANDOMIZED_FLAGS),
+    },
+    "crossing": {
+        "ppo": ("PPO", "ppo_crossing.py", ""),
+        "rapid": ("RAPID", "rapid_ppo.py", ""),
+        "dbc": ("DBC", "dbc_ppo_crossing.py", ""),
+        "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
+    },
+}
+
+# What the paper reports (SPEC 10); its Table 2 and 3 bodies were lost with the extraction.
+PAPER_RESULTS = {
+    "sparse-cartpole": "SAC about 200 at sigma = 0, then fails as the noise grows; DBC never "
+    "optimal; DeePS above SAC with noise; DeePS w/ ir above DeePS; no constraint fails; "
+    "projection at least as good as normalize (20 runs, last 10 evaluation episodes).",
+    "randomized-cartpole": "DeePS +53.5% over SAC and +79.0% over DBC on average; DBC only "
+    "marginally ahead of DeePS at sigma = 0 (20 runs).",
+    "crossing": "test: DeePS 0.403, PPO and DBC about 0.224, RAPID about 0.202; DBC best on "
+    "train (5 runs; 100 train / 30 test episodes).",
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One script invocation of a grid."""
+
+    name: str
+    method: str
+    noise: Optional[float]
+    seed: int
+    command: tuple[str, ...]
+    run_path: Path
+    log_path: Path
+
+
+def run_name(method: str, noise: Optional[float], seed: int, total_timesteps: Optional[int]) -> str:
+    name = method if noise is None else f"{method}__noise{float(noise)}"
+    name += f"__seed{seed}"
+    return name if total_timesteps is None else f"{name}__steps{total_timesteps}"
+
+
+def build_grid(
+    experiment: str,
+    seeds: int,
+    root: str = "bench_runs",
+    noise_levels: Optional[tuple[float, ...]] = None,
+    total_timesteps: Optional[int] = None,
+    methods: Optional[tuple[str, ...]] = None,
+    first_seed: int = 1,
+    python: str = sys.executable,
+) -> list[Job]:
+    """Every (method, setting, seed) invocation of an experiment, in a stable order."""
+    table = METHODS[experiment]
+    unknown = sorted(set(methods or ()) - set(table))
+    if unknown:
+        raise ValueError(f"unknown methods {unknown} for {experiment}; choose from {list(table)}")
+    if seeds < 1:
+        raise ValueError(f"seeds must be >= 1, got {seeds}")
+    settings: tuple[Optional[float], ...] = (None,)
+    if experiment != "crossing":
+        settings = tuple(noise_levels) if noise_levels is not None else NOISE_LEVELS
+    out = Path(root) / experiment
+    jobs = []
+    for seed in range(first_seed, first_seed + seeds):
+        for noise in settings:
+            for method in methods or tuple(table):
+                _, script, flags = table[method]
+                name = run_name(method, noise, seed, total_timesteps)
+                script_path = os.path.relpath(PROJECT_DIR / script)
+                command = [python, script_path, *flags.split(), "--seed", str(seed)]
+                if noise is not None:
+                    command += ["--noise", str(float(noise))]
+                if total_timesteps is not None:
+                    command += ["--total-timesteps", str(total_timesteps)]
+                command += ["--run-dir", str(out), "--run-name", name]
+                jobs.append(
+                    Job(
+                        name,
+                        method,
+                        noise,
+                        seed,
+                        tuple(command),
+                        out / name,
+                        out / "logs" / f"{name}.log",
+                    )
+                )
+    return jobs
+
+
+def run_job(job: Job, cwd: str) -> int:
+    """Runs one job with one torch thread, its output into its log file; returns the exit code."""
+    job.log_path.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with open(job.log_path, "w") as log:
+        return subprocess.run(
+            job.command, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT
+        ).returncode
+
+
+def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
+    """Runs the jobs without a summary.json on `workers` processes; one failure stops nothing."""
+    todo = [job for job in jobs if not (job.run_path / "summary.json").exists()]
+    result = {"skipped": [j for j in jobs if j not in todo], "done": [], "failed": []}
+    print(
+        f"{len(jobs)} runs in the grid, {len(result['skipped'])} already finished, {len(todo)} to run"
+    )
+    with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), desc="runs") as bar:
+        futures = {pool.submit(run_job, job, cwd): job for job in todo}
+        for future in as_completed(futures):
+            job = futures[future]
+            code = future.result()
+            ok = code == 0 and (job.run_path / "summary.json").exists()
+            result["done" if ok else "failed"].append((job, code))
+            bar.update(1)
+            bar.set_postfix(failed=len(result["failed"]))
+    for job, code in result["failed"]:
+        print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics: interquartile mean with a stratified bootstrap (Agarwal et al. 2021, "Deep RL at
+# the edge of the statistical precipice"), on scipy's trimmed mean.
+# ---------------------------------------------------------------------------------------------
+
+
+def iqm(scores: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the scores."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(scores, dtype=float).ravel(), 0.25))
+
+
+def stratified_bootstrap_ci(
+    scores_by_task: list[np.ndarray], reps: int = 2000, confidence: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """IQM over all tasks' runs and its percentile interval, resampling runs within each task."""
+    rng = np.random.default_rng(seed)
+    tasks = [np.asarray(s, dtype=float) for s in scores_by_task if len(s)]
+    point = iqm(np.concatenate(tasks))
+    samples = [
+        iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
+        for _ in range(reps)
+    ]
+    alpha = (1 - confidence) / 2
+    return point, float(np.quantile(samples, alpha)), float(np.quantile(samples, 1 - alpha))
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+
+def load_runs(experiment: str, root: str = "bench_runs") -> list[dict]:
+    """The finished runs of an experiment: method, noise, seed, summary, run path."""
+    runs = []
+    for summary_path in sorted((Path(root) / experiment).glob("*/summary.json")):
+        name = summary_path.parent.name
+        method, *rest = name.split("__")
+        if method not in METHODS[experiment]:
+            continue
+        parts = {"noise": None, "steps": None}
+        for part in rest:
+            for key in ("noise", "seed", "steps"):
+                if part.startswith(key):
+                    parts[key] = (
+                        float(part[len(key) :]) if key == "noise" else int(part[len(key) :])
+                    )
+        with open(summary_path) as f:
+            summary = json.load(f)
+        runs.append({"method": method, **parts, "summary": summary, "path": summary_path.parent})
+    return runs
+
+
+def read_curve(run_path: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of one scalar tag from a run's TensorBoard event file."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    if tag not in acc.Tags()["scalars"]:
+        return np.zeros(0), np.zeros(0)
+    events = acc.Scalars(tag)
+    return np.array([e.step for e in events]), np.array([e.value for e in events])
+
+
+def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
+    """(column label, summary metric, TensorBoard tag) of the experiment's table."""
+    if experiment == "crossing":
+        return [
+            ("Train", "final_train_return", "charts/train_return"),
+            ("Test", "final_test_return", "eval/test_return"),
+        ]
+    return [("Return", "final_eval_return", "eval/episodic_return")]
+
+
+def format_table(experiment: str, runs: list[dict]) -> str:
+    """The paper's layout: one row per method, a column per noise level (or train/test)."""
+    methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
+    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
+    columns = [(label, metric, None) for label, metric, _ in metric_columns(experiment)]
+    if noises:
+        columns = [(f"sigma = {n}", "final_eval_return", n) for n in noises]
+    cells: dict[tuple[str, int], np.ndarray] = {}
+    for m in methods:
+        for c, (_, metric, noise) in enumerate(columns):
+            values = [
+                r["summary"]["metrics"][metric]
+                for r in runs
+                if r["method"] == m and r["noise"] == noise
+            ]
+            cells[m, c] = np.array([v for v in values if v is not None and np.isfinite(v)])
+    best = {
+        c: max((cells[m, c].mean() for m in methods if len(cells[m, c])), default=None)
+        for c in range(len(columns))
+    }
+    lines = [
+        "| method | " + " | ".join(label for label, _, _ in columns) + " | seeds | steps/s |",
+        "|---|" + "---|" * (len(columns) + 2),
+    ]
+    for m in methods:
+        row = []
+        for c in range(len(columns)):
+            v = cells[m, c]
+            if not len(v):
+                row.append("–")
+                continue
+            text = (
+                f"{v.mean():.3f} ({v.std():.3f})"
+                if experiment == "crossing"
+                else f"{v.mean():.1f} ({v.std():.1f})"
+            )
+            row.append(f"**{text}**" if np.isclose(v.mean(), best[c]) else text)
+        seeds = sorted({len(cells[m, c]) for c in range(len(columns))})
+        sps = np.mean([r["summary"]["sps"] for r in runs if r["method"] == m])
+        label = METHODS[experiment][m][0]
+        lines.append(
+            f"| {label} | " + " | ".join(row) + f" | {'/'.join(map(str, seeds))} | {sps:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def format_iqm(experiment: str, runs: list[dict]) -> str:
+    """IQM over runs (stratified over settings) with a 95% bootstrap interval, per method."""
+    lines = ["| method | metric | IQM | 95% CI | runs |", "|---|---|---|---|---|"]
+    for m in METHODS[experiment]:
+        mine = [r for r in runs if r["method"] == m]
+        if not mine:
+            continue
+        for label, metric, _ in metric_columns(experiment):
+            by_task = [
+                np.array([r["summary"]["metrics"][metric] for r in mine if r["noise"] == n])
+                for n in sorted({r["noise"] for r in mine}, key=lambda x: -1 if x is None else x)
+            ]
+            by_task = [t[np.isfinite(t)] for t in by_task]
+            if not sum(len(t) for t in by_task):
+                continue
+            point, low, high = stratified_bootstrap_ci(by_task)
+            lines.append(
+                f"| {METHODS[experiment][m][0]} | {label} | {point:.3f} | [{low:.3f}, {high:.3f}] | {sum(len(t) for t in by_task)} |"
+            )
+    return "\n".join(lines)
+
+
+def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
+    """Mean evaluation curve per method with a 95% Student-t confidence band, one panel per setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy import stats
+
+    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
+    panels = [(f"sigma = {n}", n, metric_columns(experiment)[0][2]) for n in noises]
+    if not noises:
+        panels = [(label, None, tag) for label, _, tag in metric_columns(experiment)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (title, noise, tag) in zip(axes[0], panels):
+        for m in METHODS[experiment]:
+            curves = [
+                read_curve(r["path"], tag) for r in runs if r["method"] == m and r["noise"] == noise
+            ]
+            curves = [c for c in curves if len(c[0])]
+            if not curves:
+                continue
+            steps = curves[0][0]
+            for s, _ in curves[1:]:
+                steps = np.intersect1d(steps, s)
+            values = np.stack([np.interp(steps, s, v) for s, v in curves])
+            mean = values.mean(axis=0)
+            ax.plot(steps, mean, label=METHODS[experiment][m][0])
+            if len(values) > 1:
+                half = (
+                    stats.t.ppf(0.975, len(values) - 1)
+                    * values.std(axis=0, ddof=1)
+                    / np.sqrt(len(values))
+                )
+                ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
+        ax.set_title(title)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel(
+            "train return (last 100)" if tag == "charts/train_return" else "evaluation return"
+        )
+        if experiment != "crossing":
+            ax.set_ylim(0, 205)
+        else:
+            ax.set_ylim(0, 1)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
+def write_report(experiment: str, root: str = "bench_runs", out_dir: str = "results") -> Path:
+    runs = load_runs(experiment, root)
+    if not runs:
+        raise SystemExit(f"error: no finished runs (summary.json) under {Path(root) / experiment}")
+    out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
+    plot_curves(experiment, runs, out_png)
+    steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
+    text = "\n\n".join(
+        [
+            f"# {experiment}: results",
+            f"{len(runs)} finished runs under `{Path(root) / experiment}`, "
+            f"{'/'.join(map(str, steps))} environment steps each. Cells: mean (std) over seeds of "
+            + (
+                "the mean return of the last 100 training episodes (Train) and of 30 test "
+                "episodes, 10 per unseen layout (Test)."
+                if experiment == "crossing"
+                else "the final evaluation's mean return over 10 episodes (dense reward, max 200)."
+            )
+            + " Best mean per column in bold.",
+            format_table(experiment, runs),
+            "Interquartile mean over all runs (stratified bootstrap over settings, 2000 resamples):",
+            format_iqm(experiment, runs),
+            f"Paper's reported result: {PAPER_RESULTS[experiment]}",
+            f"![curves]({out_png.name})",
+        ]
+    )
+    out_md.write_text(text + "\n")
+    print(f"wrote {out_md} and {out_png}")
+    return out_md
+
+
+@dataclass
+class Run:
+    """Run an experiment's grid (skipping finished runs)."""
+
+    experiment: Experiment
+    """which of the paper's experiments"""
+    seeds: int = 2
+    """seeds per (method, setting): 1 .. seeds"""
+    workers: int = 2
+    """parallel runs (one torch thread each)"""
+    root: str = "bench_runs"
+    """where the run folders and logs go"""
+    noise_levels: Optional[tuple[float, ...]] = None
+    """cartpole noise levels (default: 0.0 0.1 0.2 0.5 1.0)"""
+    total_timesteps: Optional[int] = None
+    """override every script's run length (for a smaller sweep; the run names record it)"""
+    methods: Optional[tuple[str, ...]] = None
+    """a subset of the experiment's methods (default: all)"""
+    first_seed: int = 1
+    """first seed (to split seeds over machines)"""
+    dry_run: bool = False
+    """print the commands of the grid and exit"""
+
+
+@dataclass
+class Report:
+    """Tabulate and plot an experiment's finished runs."""
+
+    experiment: Experiment
+    """which of the paper's experiments"""
+    root: str = "bench_runs"
+    """where the run folders are"""
+    out_dir: str = "results"
+    """where results/<experiment>.md and .png go"""
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    cmd = tyro.extras.subcommand_cli_from_dict({"run": Run, "report": Report}, args=argv)
+    if isinstance(cmd, Report):
+        write_report(cmd.experiment, cmd.root, cmd.out_dir)
+        return 0
+    try:
+        jobs = build_grid(
+            cmd.experiment,
+            cmd.seeds,
+            cmd.root,
+            cmd.noise_levels,
+            cmd.total_timesteps,
+            cmd.methods,
+            cmd.first_seed,
+        )
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if cmd.dry_run:
+        for job in jobs:
+            print(" ".join(["python", *job.command[1:]]))
+        return 0
+    result = run_grid(jobs, cmd.workers)
+    return 1 if result["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""Unit tests of the DeePS pieces of deeps_sac.py (SPEC section 5): the policy distance, the
+metric-space distance, the DeePS loss against hand-computed numbers, the projection, and the
+representation losses (policy actions, not buffer actions; gradients only where they belong)."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+from conftest import encoder_and_model, grads_are_none, grads_are_nonzero, make_batch
+
+import deeps_sac
+
+
+@pytest.fixture
+def nets():
+    encoder, transition_model = encoder_and_model(deeps_sac)
+    return encoder, transition_model, deeps_sac.Projection(50, 32), deeps_sac.Actor(50, 1, 32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Distances
+# ---------------------------------------------------------------------------------------------
+
+
+def test_policy_distance_hand_values():
+    atanh = torch.atanh
+    one_dim = deeps_sac.policy_distance(
+        atanh(torch.tensor([[0.5]])), atanh(torch.tensor([[-0.25]]))
+    )
+    assert one_dim.shape == (1,)
+    assert one_dim.item() == pytest.approx(0.75)  # |0.5 - (-0.25)|
+    mean_i = atanh(torch.tensor([[0.5, 0.1], [0.5, -0.8]]))
+    mean_j = atanh(torch.tensor([[-0.25, 0.1], [-0.25, 0.2]]))
+    # (0.75 + 0) / 2 = 0.375 and (0.75 + 1.0) / 2 = 0.875: the mean over action dims
+    torch.testing.assert_close(
+        deeps_sac.policy_distance(mean_i, mean_j), torch.tensor([0.375, 0.875])
+    )
+
+
+def test_policy_distance_properties():
+    torch.manual_seed(0)
+    a, b = torch.randn(64, 3) * 3, torch.randn(64, 3) * 3
+    assert torch.equal(deeps_sac.policy_distance(a, a), torch.zeros(64))
+    assert torch.equal(deeps_sac.policy_distance(a, b), deeps_sac.policy_distance(b, a))
+    huge = deeps_sac.policy_distance(a * 1e3, b * 1e3)
+    assert huge.min() >= 0.0 and huge.max() <= 2.0
+    extreme = deeps_sac.policy_distance(torch.full((1, 3), 50.0), torch.full((1, 3), -50.0))
+    assert extreme.item() == pytest.approx(2.0)
+
+
+def test_latent_distance_hand_value_and_bound_in_the_ball():
+    u, v = torch.tensor([[1.0, -2.0, 0.5]]), torch.tensor([[0.0, 1.0, 0.5]])
+    assert deeps_sac.latent_distance(u, v).item() == pytest.approx((1 + 3 + 0) / 3)
+    # normalize ablation: in the L2 ball of radius sqrt(50) the mean |difference| is at most 2.
+    torch.manual_seed(0)
+    radius = math.sqrt(50)
+    x = deeps_sac.ball_normalize(torch.randn(256, 50) * 100, radius)
+    y = deeps_sac.ball_normalize(-x + 1e-3 * torch.randn(256, 50), radius)
+    d = deeps_sac.latent_distance(x, y)
+    assert d.max() <= 2.0 + 1e-5 and d.max() > 1.0
+
+
+# ---------------------------------------------------------------------------------------------
+# DeePS loss
+# ---------------------------------------------------------------------------------------------
+
+
+def test_deeps_loss_hand_value_and_gradients():
+    """Batch 3, 2 dims, pairs (0, 1), (1, 2), (2, 0), gamma 0.9, d = mean |u_k - v_k|.
+
+    d(z_i, z_j):   (1 + 0.5)/2 = 0.75,  (1.5 + 0)/2 = 0.75,  (0.5 + 0.5)/2 = 0.5
+    d(z'_i, z'_j): (0 + 0.4)/2 = 0.2,   (0.8 + 1.2)/2 = 1.0, (0.8 + 0.8)/2 = 0.8
+    D_ij = 0.5, 1.0, 0.0 -> target = 0.1 D + 0.9 d' = 0.23, 1.0, 0.72
+    loss = (0.52^2 + 0.25^2 + 0.22^2) / 3 = (0.2704 + 0.0625 + 0.0484) / 3 = 0.1271
+    """
+    z = torch.tensor([[0.0, 0.0], [1.0, 0.5], [-0.5, 0.5]], requires_grad=True)
+    policy_next_z = torch.tensor([[0.2, 0.2], [0.2, -0.2], [1.0, 1.0]], requires_grad=True)
+    policy_dist = torch.tensor([0.5, 1.0, 0.0], requires_grad=True)
+    loss = deeps_sac.deeps_loss(z, policy_next_z, policy_dist, 0.9, torch.tensor([1, 2, 0]))
+    assert loss.shape == ()
+    assert loss.item() == pytest.approx(0.1271, rel=1e-5)
+    loss.backward()
+    assert policy_next_z.grad is None and policy_dist.grad is None
+    assert (z.grad.abs().sum(dim=1) > 0).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# Projection
+# ---------------------------------------------------------------------------------------------
+
+
+def test_projection_is_bounded_and_does_not_saturate():
+    torch.manual_seed(0)
+    projection = deeps_sac.Projection(50, 32)
+    for scale in (1.0, 1e3, 1e6):
+        z = projection(torch.randn(128, 50) * scale)
+        assert z.shape == (128, 32)
+        assert z.min() >= -1.0 and z.max() <= 1.0
+        # The LayerNorm keeps tanh out of saturation whatever the encoder's scale (SPEC 5).
+        assert (z.abs() > 0.99).float().mean() < 0.1, scale
+
+
+# ---------------------------------------------------------------------------------------------
+# Representation losses
+# ---------------------------------------------------------------------------------------------
+
+
+def deeps_value(data, nets, perm) -> torch.Tensor:
+    losses, _ = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    return losses["deeps_loss"].detach()
+
+
+def test_representation_losses_values_and_shapes(nets):
+    encoder, transition_model, projection, actor = nets
+    data, perm = make_batch(8), torch.randperm(8)
+    losses, h = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    assert set(losses) == {"deeps_loss", "transition_loss", "policy_distance"}
+    assert all(v.shape == () for v in losses.values())
+    assert h.shape == (8, 50)
+    with torch.no_grad():
+        h_ref = encoder(data["obs"])
+        mean, _ = actor(h_ref)
+        dist = deeps_sac.policy_distance(mean, mean[perm])
+        next_z = projection(transition_model(h_ref, torch.tanh(mean)))  # the policy's action
+        deeps_ref = deeps_sac.deeps_loss(projection(h_ref), next_z, dist, 0.99, perm)
+        pred = transition_model(h_ref, data["actions"])  # T itself learns the buffer's actions
+        transition_ref = 0.5 * (pred - encoder(data["next_obs"])).pow(2).mean()
+    torch.testing.assert_close(losses["policy_distance"], dist.mean())
+    assert 0.0 <= losses["policy_distance"].item() <= 2.0
+    torch.testing.assert_close(losses["deeps_loss"].detach(), deeps_ref)
+    torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
+
+
+def test_deeps_loss_uses_the_policy_not_the_buffer_actions(nets):
+    data, perm = make_batch(8), torch.randperm(8)
+    other_actions = {**data, "actions": -data["actions"]}
+    base, _ = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    changed, _ = deeps_sac.representation_losses(other_actions, *nets, 0.99, perm)
+    assert torch.equal(base["deeps_loss"], changed["deeps_loss"])
+    assert torch.equal(base["policy_distance"], changed["policy_distance"])
+    assert not torch.equal(base["transition_loss"], changed["transition_loss"])
+
+    encoder, transition_model, projection, actor = nets
+    other_actor = copy.deepcopy(actor)
+    with torch.no_grad():
+        other_actor.fc_mean.weight.add_(0.5 * torch.randn_like(other_actor.fc_mean.weight))
+    other_nets = (encoder, transition_model, projection, other_actor)
+    assert not torch.equal(deeps_value(data, nets, perm), deeps_value(data, other_nets, perm))
+
+
+def test_representation_gradients(nets):
+    """The DeePS loss trains the encoder and psi only; the model loss trains T (and phi through
+    T's input), never psi or the actor."""
+    encoder, transition_model, projection, actor = nets
+    losses, _ = deeps_sac.representation_losses(make_batch(8), *nets, 0.99, torch.randperm(8))
+    losses["deeps_loss"].backward(retain_graph=True)
+    assert grads_are_nonzero(encoder) and grads_are_nonzero(projection)
+    assert grads_are_none(actor) and grads_are_none(transition_model)
+    projection.zero_grad(set_to_none=True)
+    losses["transition_loss"].backward()
+    assert grads_are_nonzero(transition_model)
+    assert grads_are_none(actor) and grads_are_none(projection)
+
+
+@pytest.mark.parametrize("max_norm", [None, math.sqrt(50)], ids=["none", "normalize"])
+def test_representation_losses_without_projection(nets, max_norm):
+    """--latent-constraint none / normalize: the same loss on h itself (psi = identity)."""
+    actor = nets[3]
+    encoder, model = encoder_and_model(deeps_sac, seed=1, max_norm=max_norm)
+    data, perm = make_batch(8), torch.randperm(8)
+    data["obs"] = 10 * data["obs"]  # far enough out for the ball to bind under normalize
+    identity_nets = (encoder, model, torch.nn.Identity(), actor)
+    losses, h = deeps_sac.representation_losses(data, *identity_nets, 0.99, perm)
+    with torch.no_grad():
+        mean, _ = actor(h)
+        next_h = model(h, torch.tanh(mean))
+        dist = deeps_sac.policy_distance(mean, mean[perm])
+        expected = deeps_sac.deeps_loss(h, next_h, dist, 0.99, perm)
+    torch.testing.assert_close(losses["deeps_loss"].detach(), expected)
+    if max_norm is not None:
+        assert h.norm(dim=1).max() <= max_norm * (1 + 1e-5)

@@ -1,0 +1,349 @@
+"""Smoke, logging, checkpoint, determinism and CLI tests of the three SAC-family scripts
+(SPEC sections 1, 3, 4 and 5): every run reaches the burst of updates and the per-step updates,
+and the tests check the numbers they log, not only that they exit."""
+
+from __future__ import annotations
+
+import ast
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import (
+    CONFIGS,
+    DBC,
+    DEEPS,
+    EVAL_EPISODES,
+    EVAL_FREQUENCY,
+    EXPECTED_UPDATES,
+    LEARNING_STARTS,
+    LOG_FREQUENCY,
+    NOISE,
+    OBS_DIM,
+    SAC,
+    SCRIPTS,
+    SMOKE,
+    TOTAL_STEPS,
+    args_docstrings,
+    help_text,
+    read_scalars,
+    read_tensor_tags,
+    run_cli,
+    run_in_process,
+    squash,
+)
+
+import dbc_sac
+import deeps_sac
+import envs
+import sac_continuous_cartpole
+
+MODULES = {SAC: sac_continuous_cartpole, DBC: dbc_sac, DEEPS: deeps_sac}
+
+COMMON_TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/latent_norm",
+    "losses/qf1_loss",
+    "losses/qf2_loss",
+    "losses/actor_loss",
+    "losses/alpha_loss",
+    "eval/episodic_return",
+}
+SCRIPT_TAGS = {
+    SAC: set(),
+    DBC: {"losses/bisim_loss", "losses/transition_loss", "losses/reward_loss"},
+    DEEPS: {"losses/deeps_loss", "losses/transition_loss", "charts/policy_distance"},
+}
+SCRIPT_LOSSES = {
+    SAC: {"qf1_loss", "qf2_loss", "actor_loss", "alpha_loss"},
+    DBC: {
+        "qf1_loss",
+        "qf2_loss",
+        "actor_loss",
+        "alpha_loss",
+        "bisim_loss",
+        "transition_loss",
+        "reward_loss",
+    },
+    DEEPS: {"qf1_loss", "qf2_loss", "actor_loss", "alpha_loss", "deeps_loss", "transition_loss"},
+}
+SCRIPT_NETWORKS = {
+    SAC: {"encoder", "qf1", "qf2", "actor"},
+    DBC: {"encoder", "qf1", "qf2", "actor", "transition_model", "reward_decoder"},
+    DEEPS: {"encoder", "qf1", "qf2", "actor", "transition_model", "projection"},
+}
+# Radius of the latent ball under --latent-constraint normalize (SPEC 4 and 5).
+BALL_RADIUS = {DBC: 0.5 / (1 - 0.99), DEEPS: math.sqrt(50)}
+
+
+def flag_value(config: str, flag: str) -> str | None:
+    flags = CONFIGS[config][1]
+    return flags[flags.index(flag) + 1] if flag in flags else None
+
+
+# ---------------------------------------------------------------------------------------------
+# Smoke: summary.json, TensorBoard scalars, checkpoint, replay buffer
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_summary_metrics(tiny_runs, config):
+    script = CONFIGS[config][0]
+    summary = tiny_runs(config, *SMOKE).summary
+    metrics = summary["metrics"]
+    assert metrics["num_updates"] == EXPECTED_UPDATES == 300
+    assert [step for step, _ in summary["eval_curve"]] == [EVAL_FREQUENCY, TOTAL_STEPS]
+    assert math.isfinite(metrics["final_eval_return"])
+    assert metrics["final_eval_return"] == summary["eval_curve"][-1][1]
+    assert metrics["best_eval_return"] == max(v for _, v in summary["eval_curve"])
+    assert summary["sps"] > 0 and summary["wall_time"] > 0
+    for name in SCRIPT_LOSSES[script]:
+        assert math.isfinite(metrics[f"final_{name}"]), name
+    assert summary["args"]["noise"] == NOISE
+    assert summary["args"]["total_timesteps"] == TOTAL_STEPS
+    if script != SAC:
+        assert summary["args"]["latent_constraint"] == flag_value(config, "--latent-constraint")
+        assert summary["args"]["intrinsic_reward"] == ("--intrinsic-reward" in CONFIGS[config][1])
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_eval_returns_are_env_returns(tiny_runs, config):
+    """The eval env pays 1 per step (dense reward, the terminating step too): every episode's
+    return is its length, so the mean over the episodes times their number is an integer in
+    [episodes, 200 * episodes] -- an intrinsic bonus leaking into evaluation would break this."""
+    for _, value in tiny_runs(config, *SMOKE).summary["eval_curve"]:
+        total = value * EVAL_EPISODES
+        assert total == pytest.approx(round(total), abs=1e-9)
+        assert EVAL_EPISODES <= total <= envs.CARTPOLE_MAX_STEPS * EVAL_EPISODES
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_tensorboard_scalars(tiny_runs, config):
+    script, flags = CONFIGS[config]
+    run = tiny_runs(config, *SMOKE)
+    scalars = run.scalars
+    expected = COMMON_TAGS | SCRIPT_TAGS[script]
+    if "--intrinsic-reward" in flags:
+        expected.add("charts/intrinsic_reward")
+    assert expected <= set(scalars), expected - set(scalars)
+    if "--intrinsic-reward" not in flags:
+        assert "charts/intrinsic_reward" not in scalars
+
+    # Losses every LOG_FREQUENCY updates: 10 logs during the burst at step LEARNING_STARTS,
+    # then one every LOG_FREQUENCY steps.
+    burst_logs = [LEARNING_STARTS] * (LEARNING_STARTS // LOG_FREQUENCY)
+    later_logs = list(range(LEARNING_STARTS + LOG_FREQUENCY, TOTAL_STEPS + 1, LOG_FREQUENCY))
+    for tag in expected - {"charts/episodic_return", "charts/episodic_length"}:
+        if tag.startswith("losses/") or tag in {"charts/SPS", "charts/latent_norm"}:
+            assert [s for s, _ in scalars[tag]] == burst_logs + later_logs, tag
+            assert all(math.isfinite(v) for _, v in scalars[tag]), tag
+    assert [s for s, _ in scalars["eval/episodic_return"]] == [EVAL_FREQUENCY, TOTAL_STEPS]
+    np.testing.assert_allclose(
+        [v for _, v in scalars["eval/episodic_return"]],
+        [v for _, v in run.summary["eval_curve"]],
+        rtol=1e-6,
+    )
+    assert all(v > 0 for _, v in scalars["charts/SPS"])
+    assert all(1 <= v <= envs.CARTPOLE_MAX_STEPS for _, v in scalars["charts/episodic_length"])
+    # The last logged losses are the summary's final ones.
+    for name in SCRIPT_LOSSES[script]:
+        assert scalars[f"losses/{name}"][-1][1] == pytest.approx(
+            run.summary["metrics"][f"final_{name}"], rel=1e-6
+        )
+    if "--intrinsic-reward" in flags:
+        values = [v for _, v in scalars["charts/intrinsic_reward"]]
+        assert values and all(0.0 <= v <= 0.2 + 1e-7 for v in values)
+    if script == DEEPS:
+        assert all(0.0 <= v <= 2.0 for _, v in scalars["charts/policy_distance"])
+    if flag_value(config, "--latent-constraint") == "normalize":
+        radius = BALL_RADIUS[script]
+        assert all(v <= radius * (1 + 1e-5) for _, v in scalars["charts/latent_norm"])
+    assert "hyperparameters/text_summary" in read_tensor_tags(run.path)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_saved_model(tiny_runs, config):
+    script = CONFIGS[config][0]
+    run = tiny_runs(config, *SMOKE)
+    checkpoint = torch.load(run.path / "model.pt", map_location="cpu", weights_only=True)
+    assert SCRIPT_NETWORKS[script] <= set(checkpoint)
+    # The saved weights are the final networks of the run.
+    for name in SCRIPT_NETWORKS[script]:
+        live = run.namespace[name].state_dict()
+        assert set(checkpoint[name]) == set(live), name
+        for key, value in live.items():
+            assert torch.equal(checkpoint[name][key], value), f"{name}.{key}"
+    # They load into freshly built networks of the script's module.
+    module = MODULES[script]
+    module.Encoder(OBS_DIM, 50).load_state_dict(checkpoint["encoder"])
+    module.Actor(50, 1, 32).load_state_dict(checkpoint["actor"])
+    module.QNetwork(50, 1, 32).load_state_dict(checkpoint["qf1"])
+    if script != SAC:
+        module.TransitionModel(50, 1, 32).load_state_dict(checkpoint["transition_model"])
+    if script == DBC:
+        module.RewardDecoder(50, 32).load_state_dict(checkpoint["reward_decoder"])
+    if config == "deeps-projection":
+        deeps_sac.Projection(50, 32).load_state_dict(checkpoint["projection"])
+    elif script == DEEPS:
+        assert checkpoint["projection"] == {}  # normalize / none: no projection parameters
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_replay_buffer_transitions(tiny_runs, config):
+    """No stored transition crosses an episode boundary (SPEC 1 / STYLE: no phantom step), and
+    stored rewards are the env's sparse 0/1 reward plus, with --intrinsic-reward, a bonus in
+    [0, 0.2] whose per-episode mean is what charts/intrinsic_reward logs."""
+    run = tiny_runs(config, *SMOKE)
+    rb = run.namespace["rb"]
+    assert rb.size == TOTAL_STEPS
+    obs, next_obs = rb.obs[: rb.size], rb.next_obs[: rb.size]
+    dones, rewards = rb.dones[: rb.size, 0], rb.rewards[: rb.size, 0]
+    continues = np.all(next_obs[:-1] == obs[1:], axis=1)
+    length, ends = 0, []
+    for i in range(rb.size - 1):
+        length += 1
+        episode_end = dones[i] == 1.0 or length == envs.CARTPOLE_MAX_STEPS
+        assert continues[i] != episode_end, f"transition {i}: boundary mismatch"
+        if episode_end:
+            ends.append(i)
+            length = 0
+    assert ends, "the run should end several episodes"
+
+    if "--intrinsic-reward" not in CONFIGS[config][1]:
+        assert set(np.unique(rewards)) <= {0.0, 1.0}
+        return
+    bonus = rewards - np.floor(rewards)
+    assert bonus.min() >= 0.0 and bonus.max() <= 0.2 + 1e-6 and bonus.max() > 0.0
+    logged = dict(run.scalars["charts/intrinsic_reward"])
+    starts = [0, *(i + 1 for i in ends[:-1])]
+    for start, end in zip(starts, ends):
+        assert logged[end + 1] == pytest.approx(bonus[start : end + 1].mean(), abs=1e-5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Determinism (SPEC 1: same seed, same machine, CPU -> identical logged numbers)
+# ---------------------------------------------------------------------------------------------
+
+
+def logged_numbers(run) -> dict:
+    return {tag: values for tag, values in run.scalars.items() if tag != "charts/SPS"}
+
+
+@pytest.mark.parametrize("config", ["sac", "dbc-none-ir", "deeps-projection"])
+def test_same_seed_same_numbers(tiny_runs, config):
+    first, again = tiny_runs(config, *SMOKE), tiny_runs(config, *SMOKE, repeat=1)
+    other_seed = tiny_runs(config, *SMOKE, "--seed", "2")
+    assert first.summary["metrics"] == again.summary["metrics"]
+    assert first.summary["eval_curve"] == again.summary["eval_curve"]
+    assert logged_numbers(first) == logged_numbers(again)
+    assert other_seed.summary["metrics"] != first.summary["metrics"]
+    assert logged_numbers(other_seed) != logged_numbers(first)
+
+
+# ---------------------------------------------------------------------------------------------
+# Valid flag values that must not crash
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_log_frequency_below_policy_frequency(script, tmp_path):
+    """--log-frequency 1 is valid (check_args accepts it), but the first logged update (update 1)
+    comes before the first actor update (update 2): the loss dict must not need actor_loss."""
+    argv = "--total-timesteps 4 --learning-starts 1 --batch-size 4 --buffer-size 10".split()
+    argv += "--hidden-dim 8 --eval-episodes 1 --log-frequency 1 --run-name r".split()
+    namespace = run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
+    assert namespace["num_updates"] == 4
+    scalars = read_scalars(tmp_path / "r")
+    assert len(scalars["losses/qf1_loss"]) == 4
+    assert "losses/actor_loss" in scalars
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI: invalid values stop with one clear message; --help documents every flag
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("script", "argv", "exit_code", "flags"),
+    [
+        (
+            SAC,
+            ["--noise", "-1", "--sparsity", "0", "--batch-size", "0"],
+            1,
+            ["--noise", "--sparsity", "--batch-size"],
+        ),
+        (SAC, ["--sparsity", "1.5"], 1, ["--sparsity"]),
+        (DBC, ["--latent-constraint", "projection"], 2, ["--latent-constraint"]),
+        (DEEPS, ["--latent-constraint", "ball"], 2, ["--latent-constraint"]),
+    ],
+    ids=["sac-noise-sparsity-batch", "sac-sparsity-above-1", "dbc-choice", "deeps-choice"],
+)
+def test_invalid_values_exit_with_message(script, argv, exit_code, flags, tmp_path):
+    result = run_cli(script, *argv, cwd=tmp_path)
+    assert result.returncode == exit_code != 0
+    for flag in flags:
+        assert flag in result.stderr, (flag, result.stderr)
+    assert "Traceback" not in result.stderr
+    assert list(tmp_path.iterdir()) == [], "nothing may be written before the arguments pass"
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("noise", -1.0), ("noise", math.inf), ("sparsity", 0.0), ("sparsity", 1.5), ("batch_size", 0)],
+)
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_check_args_names_the_flag(script, field, value):
+    module = MODULES[script]
+    assert module.check_args(module.Args()) == []
+    errors = module.check_args(module.Args(**{field: value}))
+    assert len(errors) == 1
+    assert errors[0].startswith("--" + field.replace("_", "-") + " ")
+    assert str(value) in errors[0]
+
+
+@pytest.mark.parametrize(
+    ("script", "field"), [(DBC, "transition_hidden_dim"), (DEEPS, "projection_dim")]
+)
+def test_check_args_method_fields(script, field):
+    module = MODULES[script]
+    errors = module.check_args(module.Args(**{field: 0}))
+    assert len(errors) == 1 and errors[0].startswith("--" + field.replace("_", "-"))
+
+
+REQUIRED_FLAGS = [
+    "--noise",
+    "--sparsity",
+    "--hidden-dim",
+    "--batch-size",
+    "--lr-decay",
+    "--randomize-rewards",
+    "--save-model",
+]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_help_documents_every_flag(script, capsys):
+    text = help_text(script, capsys)
+    flat = squash(text)
+    fields = args_docstrings(script)
+    required = REQUIRED_FLAGS + (
+        [] if script == SAC else ["--intrinsic-reward", "--latent-constraint"]
+    )
+    assert set(required) <= {"--" + name.replace("_", "-") for name in fields}
+    for name, (annotation, doc) in fields.items():
+        flag = "--" + name.replace("_", "-")
+        assert flag in text, flag
+        assert doc, f"{name} has no docstring"
+        assert squash(doc) in flat, f"help of {flag} does not show its docstring"
+        if annotation == "bool":
+            assert "--no-" + name.replace("_", "-") in text
+        if annotation.startswith("Literal"):
+            choices = ast.literal_eval(
+                annotation[len("Literal") :].replace("[", "(").replace("]", ")")
+            )
+            assert f"{flag} {{{','.join(choices)}}}" in text
+    module_defaults = MODULES[script].Args()
+    assert f"(default: {module_defaults.sparsity})" in flat

@@ -25,6 +25,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -441,10 +442,100 @@ class Report:
     """where results/<experiment>.md and .png go"""
 
 
+@dataclass
+class Speed:
+    """Steps per second of every script on a short run at its defaults, and MiniGrid's floor."""
+
+    cartpole_steps: int = 3_000
+    """run length of the cartpole scripts (the 1,000-update burst included)"""
+    crossing_steps: int = 30_000
+    """run length of the crossing scripts (DeePS switches to aggregation at half of it)"""
+    root: str = "bench_runs/speed"
+    """where the speed runs go"""
+    out_dir: str = "results"
+    """where results/speed.md goes"""
+
+
+SPEED_SCRIPTS = {
+    "cartpole": ("sac_continuous_cartpole.py", "dbc_sac.py", "deeps_sac.py"),
+    "crossing": ("ppo_crossing.py", "rapid_ppo.py", "dbc_ppo_crossing.py", "deeps_ppo_crossing.py"),
+}
+
+
+def random_action_sps(steps: int, seed: int = 0) -> float:
+    """Steps per second of uniform random actions in the crossing env as the scripts wrap it."""
+    import gymnasium as gym
+
+    import envs
+
+    vector_env = gym.vector.SyncVectorEnv(
+        [lambda: gym.wrappers.RecordEpisodeStatistics(envs.make_crossing(envs.TRAIN_LAYOUTS))],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    vector_env.reset(seed=seed)
+    actions = np.random.default_rng(seed).integers(0, vector_env.single_action_space.n, (steps, 1))
+    start = time.perf_counter()
+    for action in actions:
+        vector_env.step(action)
+    return steps / (time.perf_counter() - start)
+
+
+def measure_speed(cmd: Speed) -> Path:
+    """Runs each script once (one thread, one after another) and writes results/speed.md."""
+    lines = ["| script | steps | steps/s | ratio to baseline |", "|---|---|---|---|"]
+    for family, scripts in SPEED_SCRIPTS.items():
+        steps = cmd.cartpole_steps if family == "cartpole" else cmd.crossing_steps
+        baseline = None
+        for script in scripts:
+            name = f"{Path(script).stem}__steps{steps}"
+            command = [
+                sys.executable,
+                os.path.relpath(PROJECT_DIR / script),
+                "--total-timesteps",
+                str(steps),
+            ]
+            command += ["--run-dir", cmd.root, "--run-name", name]
+            if family == "crossing":
+                command += ["--eval-frequency", str(steps)]
+            if script == "deeps_ppo_crossing.py":
+                command += ["--aggregation-start", str(steps // 2)]
+            job = Job(
+                name,
+                script,
+                None,
+                1,
+                tuple(command),
+                Path(cmd.root) / name,
+                Path(cmd.root) / "logs" / f"{name}.log",
+            )
+            if run_job(job, ".") != 0:
+                raise SystemExit(f"error: {script} failed; log: {job.log_path}")
+            sps = json.loads((job.run_path / "summary.json").read_text())["sps"]
+            baseline = baseline or sps
+            lines.append(
+                f"| `{script}` | {steps} | {sps:.1f} | {baseline / sps:.2f}x time per step |"
+            )
+            print(lines[-1])
+    floor = random_action_sps(cmd.crossing_steps)
+    lines.append(
+        f"| random actions, crossing env (the floor) | {cmd.crossing_steps} | {floor:.0f} | |"
+    )
+    out = Path(cmd.out_dir) / "speed.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {out}")
+    return out
+
+
 def main(argv: Optional[list[str]] = None) -> int:
-    cmd = tyro.extras.subcommand_cli_from_dict({"run": Run, "report": Report}, args=argv)
+    cmd = tyro.extras.subcommand_cli_from_dict(
+        {"run": Run, "report": Report, "speed": Speed}, args=argv
+    )
     if isinstance(cmd, Report):
         write_report(cmd.experiment, cmd.root, cmd.out_dir)
+        return 0
+    if isinstance(cmd, Speed):
+        measure_speed(cmd)
         return 0
     try:
         jobs = build_grid(

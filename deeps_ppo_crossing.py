@@ -10,7 +10,7 @@ of RAPID's imitation. Spec: SPEC.md sections 1, 2.2, 6, 7 and 9.
 
 Run:
     python deeps_ppo_crossing.py --seed 1
-    python deeps_ppo_crossing.py --total-timesteps 200000 --aggregation-start 150000 --num-envs 200000 --num-envs 4
+    python deeps_ppo_crossing.py --total-timesteps 200000 --aggregation-start 150000 --num-envs 4
     tensorboard --logdir runs
 """
 
@@ -580,14 +580,14 @@ if __name__ == "__main__":
             if ended.any():
                 real_next_obs[ended] = np.stack(infos["final_obs"][ended])
             next_obs_buf[step] = torch.as_tensor(real_next_obs, device=device)
-            if truncations.any():
+            # MiniGrid also flags truncation when the goal is reached on the last step: terminal.
+            bootstrap = truncations & ~terminations
+            if bootstrap.any():
                 # Truncation is not terminal: bootstrap from the value of the final observation.
-                final_obs = torch.as_tensor(
-                    np.stack(infos["final_obs"][truncations]), device=device
-                )
+                final_obs = torch.as_tensor(np.stack(infos["final_obs"][bootstrap]), device=device)
                 with torch.no_grad():
                     final_values = agent.get_value(final_obs).flatten()
-                reward[torch.as_tensor(truncations, device=device)] += args.gamma * final_values
+                reward[torch.as_tensor(bootstrap, device=device)] += args.gamma * final_values
             rewards[step] = reward
             episode_ends[step] = torch.as_tensor(ended, dtype=torch.float32, device=device)
             next_obs = torch.as_tensor(next_obs_np, device=device)

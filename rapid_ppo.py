@@ -446,14 +446,14 @@ if __name__ == "__main__":
                 episode_actions[i].append(action_np[i])
             ended = terminations | truncations
             reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
-            if truncations.any():
+            # MiniGrid also flags truncation when the goal is reached on the last step: terminal.
+            bootstrap = truncations & ~terminations
+            if bootstrap.any():
                 # Truncation is not terminal: bootstrap from the value of the final observation.
-                final_obs = torch.as_tensor(
-                    np.stack(infos["final_obs"][truncations]), device=device
-                )
+                final_obs = torch.as_tensor(np.stack(infos["final_obs"][bootstrap]), device=device)
                 with torch.no_grad():
                     final_values = agent.get_value(final_obs).flatten()
-                reward[torch.as_tensor(truncations, device=device)] += args.gamma * final_values
+                reward[torch.as_tensor(bootstrap, device=device)] += args.gamma * final_values
             rewards[step] = reward
             episode_ends[step] = torch.as_tensor(ended, dtype=torch.float32, device=device)
             next_obs = torch.as_tensor(next_obs_np, device=device)

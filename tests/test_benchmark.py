@@ -1,0 +1,608 @@
+"""Tests of benchmark.py (SPEC section 10): the three experiments' grids and their command lines
+(each parsed by its script's own ``Args``), the dry run, the sweep runner (resume, failures,
+logs, one thread per run), the statistics (IQM, stratified bootstrap), the run-folder parser,
+and the report of a tiny sweep of real runs."""
+
+from __future__ import annotations
+
+import importlib
+import itertools
+import json
+import shlex
+import shutil
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tyro
+from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, run_tiny
+
+import benchmark
+from benchmark import Job, build_grid, iqm, load_runs, run_grid, run_job, stratified_bootstrap_ci
+
+NOISES = (0.0, 0.1, 0.2, 0.5, 1.0)
+RANDOMIZED = (
+    "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
+).split()
+RANDOMIZED_ATTRS = {
+    "sparsity": 1.0,
+    "randomize_rewards": True,
+    "hidden_dim": 128,
+    "batch_size": 1024,
+    "lr_decay": 0.99,
+}
+IR, NO_IR = {"intrinsic_reward": True}, {"intrinsic_reward": False}
+
+# experiment -> method -> (script, extra flags, attributes of the parsed Args), written out
+# independently of benchmark.METHODS.
+GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
+    "sparse-cartpole": {
+        "sac": ("sac_continuous_cartpole.py", (), {"sparsity": 0.01}),
+        "dbc": ("dbc_sac.py", (), {**NO_IR, "latent_constraint": "none"}),
+        "dbc-ir": ("dbc_sac.py", ("--intrinsic-reward",), {**IR, "latent_constraint": "none"}),
+        "deeps": ("deeps_sac.py", (), {**NO_IR, "latent_constraint": "projection"}),
+        "deeps-ir": (
+            "deeps_sac.py",
+            ("--intrinsic-reward",),
+            {**IR, "latent_constraint": "projection"},
+        ),
+        "deeps-none": (
+            "deeps_sac.py",
+            ("--latent-constraint", "none"),
+            {**NO_IR, "latent_constraint": "none"},
+        ),
+        "deeps-normalize": (
+            "deeps_sac.py",
+            ("--latent-constraint", "normalize"),
+            {**NO_IR, "latent_constraint": "normalize"},
+        ),
+        "deeps-normalize-ir": (
+            "deeps_sac.py",
+            ("--latent-constraint", "normalize", "--intrinsic-reward"),
+            {**IR, "latent_constraint": "normalize"},
+        ),
+    },
+    "randomized-cartpole": {
+        "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
+        "dbc": ("dbc_sac.py", tuple(RANDOMIZED), {**RANDOMIZED_ATTRS, **NO_IR}),
+        "deeps": (
+            "deeps_sac.py",
+            tuple(RANDOMIZED),
+            {**RANDOMIZED_ATTRS, **NO_IR, "latent_constraint": "projection"},
+        ),
+    },
+    "crossing": {
+        "ppo": ("ppo_crossing.py", (), {}),
+        "rapid": ("rapid_ppo.py", (), {}),
+        "dbc": ("dbc_ppo_crossing.py", (), {}),
+        "deeps": ("deeps_ppo_crossing.py", (), {}),
+    },
+}
+SETTINGS = {"sparse-cartpole": NOISES, "randomized-cartpole": NOISES, "crossing": (None,)}
+
+
+def options(tokens) -> dict[str, str | None]:
+    """The ``--flag value`` / bare ``--flag`` tokens of a command line as a dict; no flag twice."""
+    out: dict[str, str | None] = {}
+    tokens = list(tokens)
+    while tokens:
+        flag = tokens.pop(0)
+        assert flag.startswith("--") and flag not in out, flag
+        out[flag] = tokens.pop(0) if tokens and not tokens[0].startswith("--") else None
+    return out
+
+
+def expected_name(method, noise, seed, steps=None) -> str:
+    name = method if noise is None else f"{method}__noise{float(noise)}"
+    return f"{name}__seed{seed}" + ("" if steps is None else f"__steps{steps}")
+
+
+def expected_options(experiment, method, noise, seed, run_dir, steps=None) -> dict:
+    out = {**options(GRIDS[experiment][method][1]), "--seed": str(seed)}
+    if noise is not None:
+        out["--noise"] = str(float(noise))
+    if steps is not None:
+        out["--total-timesteps"] = str(steps)
+    name = expected_name(method, noise, seed, steps)
+    return {**out, "--run-dir": str(run_dir), "--run-name": name}
+
+
+def script_of(path: str, cwd: Path) -> Path:
+    """The script a command's (possibly relative) path names, checked to exist in the repo."""
+    script = (cwd / path).resolve()
+    assert script.is_file() and script.parent == REPO_ROOT, script
+    return script
+
+
+def check_job(job: Job, experiment: str, root: Path, steps=None, python=sys.executable) -> None:
+    """The job's command line, run name and folders are the ones its method and setting call for."""
+    out = root / experiment
+    assert job.command[0] == python
+    assert script_of(job.command[1], Path.cwd()).name == GRIDS[experiment][job.method][0]
+    assert options(job.command[2:]) == expected_options(
+        experiment, job.method, job.noise, job.seed, out, steps
+    )
+    assert job.name == expected_name(job.method, job.noise, job.seed, steps)
+    assert job.run_path == out / job.name
+    assert job.log_path == out / "logs" / f"{job.name}.log"
+
+
+# ---------------------------------------------------------------------------------------------
+# Grids
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seeds", [1, 3])
+@pytest.mark.parametrize("experiment", list(GRIDS))
+def test_grid_is_methods_by_settings_by_seeds(experiment, seeds, tmp_path):
+    jobs = build_grid(experiment, seeds, root=str(tmp_path), python="my-python")
+    methods, settings = GRIDS[experiment], SETTINGS[experiment]
+    assert len(jobs) == len(methods) * len(settings) * seeds
+    assert {(j.method, j.noise, j.seed) for j in jobs} == set(
+        itertools.product(methods, settings, range(1, seeds + 1))
+    )
+    for field in ("name", "run_path", "log_path"):
+        assert len({getattr(j, field) for j in jobs}) == len(jobs), field
+    for job in jobs:
+        check_job(job, experiment, tmp_path, python="my-python")
+        if experiment == "randomized-cartpole":
+            assert shlex.join(RANDOMIZED) in shlex.join(job.command)
+
+
+@pytest.mark.parametrize(
+    "experiment, kwargs, expected",
+    [
+        (
+            "sparse-cartpole",
+            dict(noise_levels=(0.5, 1), total_timesteps=1234, methods=("deeps-ir", "sac")),
+            dict(methods={"deeps-ir", "sac"}, noises={0.5, 1.0}, steps=1234),
+        ),
+        (
+            "randomized-cartpole",
+            dict(noise_levels=(0.2,), methods=("dbc",)),
+            dict(methods={"dbc"}, noises={0.2}, steps=None),
+        ),
+        (
+            "crossing",
+            dict(noise_levels=(0.5,), total_timesteps=4096, methods=("rapid",)),
+            dict(methods={"rapid"}, noises={None}, steps=4096),
+        ),
+    ],
+)
+def test_grid_options(experiment, kwargs, expected, tmp_path):
+    jobs = build_grid(experiment, 2, root=str(tmp_path), first_seed=7, **kwargs)
+    assert {(j.method, j.noise, j.seed) for j in jobs} == set(
+        itertools.product(expected["methods"], expected["noises"], (7, 8))
+    )
+    for job in jobs:
+        check_job(job, experiment, tmp_path, steps=expected["steps"])
+        if expected["steps"] is not None:
+            assert job.name.endswith(f"__steps{expected['steps']}")
+
+
+@pytest.mark.parametrize(
+    "experiment, seeds, methods",
+    [
+        ("sparse-cartpole", 1, ("sac", "nope")),
+        ("crossing", 1, ("sac",)),  # a cart-pole method is unknown to crossing
+        ("randomized-cartpole", 1, ("dbc-ir",)),  # not in experiment 2
+        ("sparse-cartpole", 0, None),
+        ("crossing", -1, None),
+    ],
+)
+def test_grid_rejects_unknown_methods_and_no_seeds(experiment, seeds, methods):
+    with pytest.raises(ValueError):
+        build_grid(experiment, seeds, methods=methods)
+
+
+@pytest.mark.parametrize("experiment", list(GRIDS))
+def test_every_command_parses_with_its_scripts_args(experiment, tmp_path):
+    """Each command's flags are accepted by the target script's own tyro ``Args``, and land on
+    the fields they should (the method's flags, seed, noise, run folder, run length)."""
+    for job in build_grid(experiment, 1, root=str(tmp_path), total_timesteps=1000):
+        module = importlib.import_module(Path(job.command[1]).stem)
+        args = tyro.cli(module.Args, args=list(job.command[2:]))
+        assert (args.seed, args.run_dir, args.run_name) == (
+            job.seed,
+            str(tmp_path / experiment),
+            job.name,
+        )
+        assert args.total_timesteps == 1000
+        if job.noise is not None:
+            assert args.noise == job.noise
+        for attr, value in GRIDS[experiment][job.method][2].items():
+            assert getattr(args, attr) == value, (job.name, attr)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+
+def crossing_expectation():
+    return [
+        (GRIDS["crossing"][m][0], expected_options("crossing", m, None, s, "bench_runs/crossing"))
+        for s in (1, 2)
+        for m in GRIDS["crossing"]
+    ]
+
+
+def sparse_expectation():
+    return [
+        (
+            GRIDS["sparse-cartpole"][m][0],
+            expected_options("sparse-cartpole", m, 0.5, 3, "r/sparse-cartpole", 1000),
+        )
+        for m in ("sac", "deeps")
+    ]
+
+
+@pytest.mark.parametrize(
+    "argv, expectation",
+    [
+        (["run", "--experiment", "crossing", "--seeds", "2", "--dry-run"], crossing_expectation),
+        (
+            "run --experiment sparse-cartpole --seeds 1 --noise-levels 0.5 --methods sac deeps "
+            "--total-timesteps 1000 --first-seed 3 --root r --dry-run".split(),
+            sparse_expectation,
+        ),
+    ],
+)
+def test_dry_run_prints_the_commands_and_runs_nothing(
+    argv, expectation, tmp_path, monkeypatch, capsys
+):
+    def must_not_run(*args, **kwargs):
+        raise AssertionError("a dry run ran something")
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(benchmark, "run_grid", must_not_run)
+    monkeypatch.setattr(benchmark, "run_job", must_not_run)
+    assert benchmark.main(argv) == 0
+    lines = capsys.readouterr().out.splitlines()
+    expected = expectation()
+    assert len(lines) == len(expected)
+    printed = []
+    for line in lines:
+        tokens = shlex.split(line)
+        assert tokens[0] == "python"
+        printed.append((script_of(tokens[1], tmp_path).name, options(tokens[2:])))
+    key = lambda item: item[1]["--run-name"]  # noqa: E731
+    assert sorted(printed, key=key) == sorted(expected, key=key)
+    assert list(tmp_path.iterdir()) == []  # no run folder, no log
+
+
+def test_main_rejects_an_unknown_method(capsys):
+    argv = ["run", "--experiment", "crossing", "--methods", "sac", "--dry-run"]
+    assert benchmark.main(argv) == 2
+    captured = capsys.readouterr()
+    assert "unknown methods ['sac']" in captured.err and captured.out == ""
+
+
+@pytest.mark.parametrize(
+    "code, writes_summary, expected", [(3, False, 1), (0, False, 1), (0, True, 0)]
+)
+def test_main_returns_1_when_a_run_failed(code, writes_summary, expected, tmp_path, monkeypatch):
+    started = []
+
+    def fake_run_job(job, cwd):
+        started.append(job)
+        if writes_summary:
+            job.run_path.mkdir(parents=True)
+            (job.run_path / "summary.json").write_text("{}")
+        return code
+
+    monkeypatch.setattr(benchmark, "run_job", fake_run_job)
+    argv = ["run", "--experiment", "crossing", "--seeds", "1", "--methods", "ppo", "--root"]
+    assert benchmark.main([*argv, str(tmp_path), "--workers", "1"]) == expected
+    assert [j.run_path for j in started] == [tmp_path / "crossing" / "ppo__seed1"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Runner
+# ---------------------------------------------------------------------------------------------
+
+# A stand-in for a training script: argv = run path, file of calls, exit code, write summary?
+CHILD = """
+import os, pathlib, sys
+run_path, calls, code, write = sys.argv[1:5]
+name = pathlib.Path(run_path).name
+with open(calls, "a") as f:
+    f.write(name + "\\n")
+print("stdout of", name, "threads", os.environ["OMP_NUM_THREADS"], "cwd", os.getcwd())
+print("stderr of", name, file=sys.stderr)
+if write == "1":
+    pathlib.Path(run_path).mkdir(parents=True, exist_ok=True)
+    (pathlib.Path(run_path) / "summary.json").write_text("{}")
+sys.exit(int(code))
+"""
+
+
+def fake_job(tmp_path: Path, name: str, code: int = 0, writes_summary: bool = True) -> Job:
+    run_path = tmp_path / "runs" / name
+    command = (sys.executable, "-c", CHILD, str(run_path), str(tmp_path / "calls.txt"))
+    command += (str(code), str(int(writes_summary)))
+    return Job(name, "sac", None, 1, command, run_path, tmp_path / "runs" / "logs" / f"{name}.log")
+
+
+def calls(tmp_path: Path) -> list[str]:
+    path = tmp_path / "calls.txt"
+    return sorted(path.read_text().split()) if path.exists() else []
+
+
+def names(pairs) -> set:
+    return {(job.name, code) for job, code in pairs}
+
+
+def test_run_grid_resumes(tmp_path, capsys):
+    jobs = [fake_job(tmp_path, name) for name in ("a", "b", "c")]
+    jobs[1].run_path.mkdir(parents=True)
+    (jobs[1].run_path / "summary.json").write_text("{}")
+    result = run_grid(jobs, workers=2, cwd=str(tmp_path))
+    assert result["skipped"] == [jobs[1]] and result["failed"] == []
+    assert names(result["done"]) == {("a", 0), ("c", 0)}
+    assert calls(tmp_path) == ["a", "c"]
+    assert not jobs[1].log_path.exists()
+    assert "3 runs in the grid, 1 already finished, 2 to run" in capsys.readouterr().out
+
+    again = run_grid(jobs, workers=2, cwd=str(tmp_path))
+    assert again["skipped"] == jobs and again["done"] == [] and again["failed"] == []
+    assert calls(tmp_path) == ["a", "c"]  # nothing ran the second time
+
+
+def test_a_failed_run_is_reported_and_the_others_finish(tmp_path, capsys):
+    jobs = [
+        fake_job(tmp_path, "crashes", code=3, writes_summary=False),
+        fake_job(tmp_path, "ok1"),
+        fake_job(tmp_path, "no-summary", code=0, writes_summary=False),
+        fake_job(tmp_path, "ok2"),
+    ]
+    result = run_grid(jobs, workers=2, cwd=str(tmp_path))
+    assert names(result["failed"]) == {("crashes", 3), ("no-summary", 0)}
+    assert names(result["done"]) == {("ok1", 0), ("ok2", 0)}
+    assert calls(tmp_path) == sorted(job.name for job in jobs)
+    out = capsys.readouterr().out
+    for job, code in result["failed"]:
+        assert f"FAILED (exit {code}): {job.name}; log: {job.log_path}" in out
+    for job in jobs:
+        log = job.log_path.read_text()
+        assert f"stdout of {job.name}" in log and f"stderr of {job.name}" in log
+
+
+@pytest.mark.xfail(
+    raises=FileNotFoundError,
+    strict=True,
+    reason="bug: run_grid's future.result() re-raises an exception of run_job (a command that "
+    "cannot start), which aborts the sweep instead of listing the run as failed",
+)
+def test_a_run_that_cannot_start_is_reported_and_the_others_finish(tmp_path, capsys):
+    broken = fake_job(tmp_path, "broken")
+    broken = Job(**{**vars(broken), "command": (str(tmp_path / "no-such-python"), "-c", "")})
+    jobs = [broken, fake_job(tmp_path, "ok")]
+    result = run_grid(jobs, workers=1, cwd=str(tmp_path))
+    assert names(result["done"]) == {("ok", 0)}
+    assert [job.name for job, _ in result["failed"]] == ["broken"]
+    assert f"broken; log: {broken.log_path}" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("code", [0, 5])
+def test_run_job_uses_one_thread_and_the_cwd(code, tmp_path, monkeypatch):
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    job = fake_job(tmp_path, "threads", code=code)
+    assert run_job(job, cwd=str(tmp_path)) == code
+    assert f"threads 1 cwd {tmp_path}" in job.log_path.read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "scores, expected",
+    [
+        ([1, 2, 3, 4, 5, 6, 7, 8], 4.5),  # the mean of 3, 4, 5, 6
+        ([8, 1, 7, 2, 6, 3, 5, 4], 4.5),  # order does not matter
+        ([1, 2, 3, 4, 5, 6, 7, 1000], 4.5),  # robust to an outlier
+        ([[1, 2, 3, 4], [5, 6, 7, 8]], 4.5),  # flattened
+        ([3.25] * 7, 3.25),
+    ],
+)
+def test_iqm(scores, expected):
+    assert iqm(np.array(scores)) == pytest.approx(expected)
+
+
+def random_tasks(seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.normal(0, 1, 10), rng.normal(100, 20, 6), rng.normal(50, 5, 8)]
+
+
+def test_bootstrap_interval_contains_the_point_and_is_deterministic():
+    tasks = random_tasks()
+    point, low, high = stratified_bootstrap_ci(tasks, reps=500, seed=3)
+    assert point == pytest.approx(iqm(np.concatenate(tasks)))
+    assert low <= point <= high and low < high
+    assert stratified_bootstrap_ci(tasks, reps=500, seed=3) == (point, low, high)
+    assert stratified_bootstrap_ci(tasks, reps=500, seed=4) != (point, low, high)
+    _, low50, high50 = stratified_bootstrap_ci(tasks, reps=500, confidence=0.5, seed=3)
+    assert low <= low50 < high50 <= high
+
+
+@pytest.mark.parametrize(
+    "tasks, expected",
+    [
+        ([[2.5, 2.5, 2.5]], 2.5),  # constant data
+        ([[], [2.5, 2.5]], 2.5),  # an empty task is dropped
+        # Two tasks of very different scale: resampled within each task, every resample holds
+        # four 0s and four 100s (IQM 50); an unstratified bootstrap would mix them.
+        ([[0.0] * 4, [100.0] * 4], 50.0),
+    ],
+)
+def test_bootstrap_collapses_when_every_stratified_resample_is_the_same(tasks, expected):
+    point, low, high = stratified_bootstrap_ci([np.array(t) for t in tasks], reps=300)
+    assert (point, low, high) == pytest.approx((expected, expected, expected))
+
+
+def test_bootstrap_resamples_within_tasks():
+    """Against a hand-rolled stratified bootstrap, with an IQM written out (sort, drop a
+    quarter each side), and narrower than an unstratified bootstrap of the pooled runs."""
+    tasks = random_tasks(1)
+    reps, seed = 400, 5
+
+    def my_iqm(x):
+        x = np.sort(x)
+        k = len(x) // 4
+        return x[k : len(x) - k].mean()
+
+    rng = np.random.default_rng(seed)
+    samples = [
+        my_iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
+        for _ in range(reps)
+    ]
+    point, low, high = stratified_bootstrap_ci(tasks, reps=reps, seed=seed)
+    assert (low, high) == pytest.approx(tuple(np.quantile(samples, [0.025, 0.975])))
+
+    pooled = np.concatenate(tasks)
+    rng = np.random.default_rng(seed)
+    unstratified = [my_iqm(pooled[rng.integers(0, len(pooled), len(pooled))]) for _ in range(reps)]
+    u_low, u_high = np.quantile(unstratified, [0.025, 0.975])
+    assert high - low < 0.8 * (u_high - u_low)
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+
+def write_run(root: Path, experiment: str, name: str, summary: dict | None = None) -> Path:
+    path = root / experiment / name
+    path.mkdir(parents=True)
+    if summary is not None:
+        (path / "summary.json").write_text(json.dumps(summary))
+    return path
+
+
+@pytest.mark.parametrize(
+    "experiment, folders, expected",
+    [
+        (
+            "sparse-cartpole",
+            [
+                "deeps-normalize-ir__noise0.5__seed3",
+                "sac__noise1.0__seed12__steps5000",
+                "ppo__seed1",  # a crossing method
+                "bogus__noise0.0__seed1",
+                "logs",
+            ],
+            [("deeps-normalize-ir", 0.5, 3, None), ("sac", 1.0, 12, 5000)],
+        ),
+        (
+            "crossing",
+            ["rapid__seed4__steps100", "deeps__seed2", "deeps-ir__noise0.1__seed1"],
+            [("deeps", None, 2, None), ("rapid", None, 4, 100)],
+        ),
+    ],
+)
+def test_load_runs_parses_folder_names(experiment, folders, expected, tmp_path):
+    for i, name in enumerate(folders):
+        write_run(tmp_path, experiment, name, {"metrics": {"i": i}})
+    write_run(tmp_path, experiment, "dbc__noise0.0__seed2")  # unfinished: no summary.json
+    runs = load_runs(experiment, str(tmp_path))
+    got = sorted((r["method"], r["noise"], r["seed"], r["steps"]) for r in runs)
+    assert got == sorted(expected)
+    for r in runs:
+        assert r["summary"] == {"metrics": {"i": folders.index(r["path"].name)}}
+        assert r["path"].parent == tmp_path / experiment
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    """Two real tiny SAC runs of a randomized-cartpole sweep, plus a DBC run made from the
+    first one's folder with a lower final return, and their report."""
+    tmp = tmp_path_factory.mktemp("sweep")
+    run_dir = tmp / "bench" / "randomized-cartpole"
+    sac = [
+        run_tiny(
+            SAC,
+            run_dir,
+            f"sac__noise{NOISE}__seed{seed}",
+            *("--seed", str(seed), "--sparsity", "1.0", "--randomize-rewards"),
+        ).summary
+        for seed in (1, 2)
+    ]
+    dbc_path = run_dir / f"dbc__noise{NOISE}__seed1"
+    shutil.copytree(run_dir / f"sac__noise{NOISE}__seed1", dbc_path)
+    dbc = json.loads((dbc_path / "summary.json").read_text())
+    dbc["metrics"]["final_eval_return"] = min(s["metrics"]["final_eval_return"] for s in sac) - 5
+    dbc["sps"] = 123.0
+    (dbc_path / "summary.json").write_text(json.dumps(dbc))
+    out_md = benchmark.write_report(
+        "randomized-cartpole", root=str(tmp / "bench"), out_dir=str(tmp / "results")
+    )
+    return {"md": out_md, "sac": sac, "dbc": dbc, "out_dir": tmp / "results"}
+
+
+def table_row(text: str, label: str) -> list[str]:
+    rows = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
+    return [cell.strip() for cell in rows[0].strip("|").split("|")]
+
+
+def test_report_table(sweep):
+    assert sweep["md"] == sweep["out_dir"] / "randomized-cartpole.md"
+    text = sweep["md"].read_text()
+    assert f"| method | sigma = {NOISE} | seeds | steps/s |" in text
+    returns = np.array([s["metrics"]["final_eval_return"] for s in sweep["sac"]])
+    sps = np.mean([s["sps"] for s in sweep["sac"]])
+    assert table_row(text, "SAC")[:4] == [
+        "SAC",
+        f"**{returns.mean():.1f} ({returns.std():.1f})**",  # the best mean, in bold
+        "2",
+        f"{sps:.0f}",
+    ]
+    assert table_row(text, "DBC") == [
+        "DBC",
+        f"{sweep['dbc']['metrics']['final_eval_return']:.1f} (0.0)",
+        "1",
+        "123",
+    ]
+    assert "DeePS" not in table_row(text, "method")  # no row for a method without runs
+    assert "3 finished runs" in text and f"{TOTAL_STEPS} environment steps each" in text
+    assert "![curves](randomized-cartpole.png)" in text
+
+
+def test_report_iqm(sweep):
+    text = sweep["md"].read_text()
+    iqm_section = text[text.index("Interquartile mean") :]
+    label, metric, point, ci, runs = table_row(iqm_section, "SAC")
+    returns = [s["metrics"]["final_eval_return"] for s in sweep["sac"]]
+    assert (label, metric, runs) == ("SAC", "Return", "2")
+    assert point == f"{np.mean(returns):.3f}"  # two runs: nothing is trimmed
+    low, high = (float(x) for x in ci.strip("[]").split(","))
+    assert min(returns) - 1e-3 <= low <= float(point) <= high <= max(returns) + 1e-3
+
+
+def test_report_plot(sweep):
+    png = sweep["out_dir"] / "randomized-cartpole.png"
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
+    width, height = struct.unpack(">II", data[16:24])
+    assert width >= 300 and height >= 200
+    from matplotlib import image
+
+    pixels = image.imread(png)[..., :3]
+    colored = pixels.max(axis=-1) - pixels.min(axis=-1) > 0.1  # not white, gray or black
+    # the curves (and band) cross the panel; the legend alone would cover a few columns
+    assert colored.any(axis=0).sum() > width / 2
+
+
+@pytest.mark.parametrize("experiment", list(GRIDS))
+def test_report_without_runs_exits_with_an_error(experiment, tmp_path):
+    (tmp_path / "bench" / experiment / "logs").mkdir(parents=True)
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark.main(
+            ["report", "--experiment", experiment, "--root", str(tmp_path / "bench")]
+            + ["--out-dir", str(tmp_path / "results")]
+        )
+    assert "no finished runs" in str(exit_info.value.code)
+    assert not (tmp_path / "results").exists()

@@ -1,0 +1,412 @@
+"""Smoke, logging, checkpoint, determinism and CLI tests of the four crossing scripts (SPEC
+sections 1, 6, 7, 8 and 9). Every run reaches the PPO update (and RAPID's imitation, DBC's and
+DeePS's losses, DeePS's switch); the tests check the numbers the runs log and store."""
+
+from __future__ import annotations
+
+import json
+import math
+import shlex
+
+import numpy as np
+import pytest
+import torch
+import tyro
+from _crossing_helpers import (
+    CROSSING_SCRIPTS,
+    DBC,
+    DEEPS,
+    END_MODES,
+    NUM_ACTIONS,
+    PPO,
+    RAPID,
+    CycleEnv,
+    cycle_obs,
+)
+from conftest import Run, read_tensor_tags, run_cli, run_in_process
+
+import dbc_ppo_crossing
+import deeps_ppo_crossing
+import envs
+import ppo_crossing
+import rapid_ppo
+
+torch.set_num_threads(1)
+
+MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
+NUM_STEPS, EVAL_FREQUENCY, SWITCH = 64, 256, 512
+BASE_ARGS = [
+    "--num-steps",
+    str(NUM_STEPS),
+    "--eval-frequency",
+    str(EVAL_FREQUENCY),
+    "--eval-episodes-per-layout",
+    "1",
+    "--no-progress-bar",
+]
+RANKING_ARGS = ["--ranking-buffer-size", "200", "--imitation-batch-size", "16"]
+SMALL_MODEL = ["--transition-hidden-dim", "32"]
+# Crossing truncates at 324 steps, so a random policy ends an episode at least every 324 steps:
+# 1024 steps give RAPID / DeePS finished episodes to imitate before DeePS's switch at 512.
+CONFIGS = {
+    "ppo": (PPO, 512, ["--save-model"]),
+    "rapid": (RAPID, 1024, [*RANKING_ARGS, "--save-model"]),
+    "dbc": (DBC, 512, [*SMALL_MODEL, "--save-model"]),
+    "deeps": (DEEPS, 1024, [*RANKING_ARGS, *SMALL_MODEL, "--aggregation-start", str(SWITCH)]),
+}
+COMMON_TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/train_return",
+    "charts/SPS",
+    "eval/test_return",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+}
+SCRIPT_TAGS = {
+    PPO: set(),
+    RAPID: {"losses/imitation_loss", "charts/ranking_buffer_score"},
+    DBC: {"losses/bisim_loss", "losses/transition_loss", "losses/reward_loss"},
+    DEEPS: {
+        "losses/imitation_loss",
+        "charts/ranking_buffer_score",
+        "losses/transition_loss",
+        "losses/deeps_loss",
+        "charts/phase",
+        "charts/policy_distance",
+    },
+}
+SAVED_NETWORKS = {
+    PPO: {"agent"},
+    RAPID: {"agent"},
+    DBC: {"agent", "transition_model", "reward_decoder"},
+    DEEPS: {"agent", "transition_model", "projection"},
+}
+
+
+def iteration_steps(total: int) -> list[int]:
+    return list(range(NUM_STEPS, total + 1, NUM_STEPS))
+
+
+def iteration_end(step: int) -> int:
+    """The step at which the update of the rollout holding `step` is logged."""
+    return math.ceil(step / NUM_STEPS) * NUM_STEPS
+
+
+def load_run(run_dir, name: str, namespace: dict) -> Run:
+    with open(run_dir / name / "summary.json") as f:
+        return Run(run_dir / name, json.load(f), namespace)
+
+
+@pytest.fixture(scope="session")
+def crossing_runs(tmp_path_factory):
+    """Factory of tiny crossing runs, cached for the session: ``crossing_runs(config, *extra,
+    repeat=0)``; another ``repeat`` runs the same command again (determinism)."""
+    root = tmp_path_factory.mktemp("crossing_runs")
+    runs: dict[tuple, Run] = {}
+
+    def run(config: str, *extra: str, repeat: int = 0) -> Run:
+        if (config, *extra, repeat) not in runs:
+            script, total, flags = CONFIGS[config]
+            name = f"{config}-{len(runs)}"
+            argv = [*BASE_ARGS, "--total-timesteps", str(total), *flags, *extra]
+            argv += ["--run-dir", str(root), "--run-name", name]
+            runs[(config, *extra, repeat)] = load_run(root, name, run_in_process(script, argv))
+        return runs[(config, *extra, repeat)]
+
+    return run
+
+
+def values_at(scalars: dict, tag: str) -> list[float]:
+    return [v for _, v in scalars[tag]]
+
+
+def steps_of(scalars: dict, tag: str) -> list[int]:
+    return [s for s, _ in scalars[tag]]
+
+
+# ---------------------------------------------------------------------------------------------
+# Smoke runs on the real crossing env
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_summary_metrics(crossing_runs, config):
+    _, total, _ = CONFIGS[config]
+    run = crossing_runs(config)
+    metrics, scalars = run.summary["metrics"], run.scalars
+    episode_returns = values_at(scalars, "charts/episodic_return")
+    assert metrics["num_episodes"] == len(episode_returns) >= total // 324
+    assert all(0.0 <= r <= 1.0 for r in episode_returns)
+    assert 0.0 <= metrics["final_train_return"] <= 1.0
+    assert metrics["final_train_return"] == pytest.approx(np.mean(episode_returns[-100:]), abs=1e-6)
+    assert 0.0 <= metrics["final_test_return"] <= 1.0
+    eval_steps = list(range(EVAL_FREQUENCY, total + 1, EVAL_FREQUENCY))
+    assert [s for s, _ in run.summary["eval_curve"]] == eval_steps
+    assert [s for s, _ in run.summary["train_curve"]] == eval_steps
+    assert metrics["final_test_return"] == run.summary["eval_curve"][-1][1]
+    assert metrics["final_train_return"] == run.summary["train_curve"][-1][1]
+    assert run.summary["args"]["total_timesteps"] == total
+    assert run.summary["sps"] > 0 and run.summary["wall_time"] > 0
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_tensorboard_scalars(crossing_runs, config):
+    script, total, _ = CONFIGS[config]
+    run = crossing_runs(config)
+    scalars = run.scalars
+    expected = COMMON_TAGS | SCRIPT_TAGS[script]
+    assert expected <= set(scalars), expected - set(scalars)
+    # PPO's losses and SPS once per update; DeePS's deeps_loss only after the switch.
+    per_update = {t for t in expected if t.startswith("losses/")} | {"charts/SPS"}
+    for tag in per_update - {"losses/imitation_loss", "losses/deeps_loss"}:
+        assert steps_of(scalars, tag) == iteration_steps(total), tag
+        assert all(math.isfinite(v) for v in values_at(scalars, tag)), tag
+    assert all(
+        0.0 <= v <= math.log(NUM_ACTIONS) + 1e-6 for v in values_at(scalars, "losses/entropy")
+    )
+    assert all(v >= -1e-7 for v in values_at(scalars, "losses/approx_kl"))
+    assert all(v > 0 for v in values_at(scalars, "charts/SPS"))
+    assert steps_of(scalars, "eval/test_return") == [s for s, _ in run.summary["eval_curve"]]
+    np.testing.assert_allclose(
+        values_at(scalars, "eval/test_return"), [v for _, v in run.summary["eval_curve"]], rtol=1e-6
+    )
+    assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "charts/train_return"))
+    # The last logged losses are the summary's final ones.
+    for tag in per_update - {"charts/SPS", "losses/imitation_loss"}:
+        name = tag.removeprefix("losses/")
+        assert scalars[tag][-1][1] == pytest.approx(
+            run.summary["metrics"][f"final_{name}"], rel=1e-5
+        )
+    assert "hyperparameters/text_summary" in read_tensor_tags(run.path)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_train_and_eval_env_layouts(crossing_runs, config):
+    """The run's own vector envs: one training env drawing the 10 train layouts, and one eval
+    env per test episode, each showing only its test layout (eval_episodes_per_layout = 1)."""
+    namespace = crossing_runs(config).namespace
+    assert [env.env.layouts for env in namespace["train_envs"].envs] == [envs.TRAIN_LAYOUTS]
+    assert namespace["train_envs"].envs[0].env.layout in envs.TRAIN_LAYOUTS
+    eval_envs = namespace["eval_envs"].envs
+    assert [env.env.layouts for env in eval_envs] == [(k,) for k in envs.TEST_LAYOUTS]
+    assert [env.env.layout for env in eval_envs] == list(envs.TEST_LAYOUTS)
+
+
+@pytest.mark.parametrize("config", ["rapid", "deeps"])
+def test_imitation_follows_finished_episodes(crossing_runs, config):
+    """Imitation runs (and is logged) after each update whose rollout finished an episode, and
+    for DeePS only before the switch; the ranking buffer holds exactly those episodes."""
+    script, total, _ = CONFIGS[config]
+    run = crossing_runs(config)
+    scalars, buffer = run.scalars, run.namespace["ranking_buffer"]
+    last_ranked = SWITCH if script == DEEPS else total
+    ranked = [s for s in steps_of(scalars, "charts/episodic_return") if s <= last_ranked]
+    assert ranked, "the budget must finish an episode to imitate"
+    assert steps_of(scalars, "losses/imitation_loss") == sorted({iteration_end(s) for s in ranked})
+    assert buffer.num_episodes == len(ranked)
+    assert 0 < len(buffer) <= 200
+    assert scalars["charts/ranking_buffer_score"][-1][1] == pytest.approx(
+        float(buffer.scores.mean()), rel=1e-6
+    )
+
+
+def test_deeps_switches_from_imitation_to_aggregation(crossing_runs):
+    scalars = crossing_runs("deeps").scalars
+    total = CONFIGS["deeps"][1]
+    phase = dict(scalars["charts/phase"])
+    assert list(phase) == iteration_steps(total)
+    # The rollout logged at step s started at s - 64: aggregating from the one starting at 512.
+    assert phase == {s: float(s > SWITCH) for s in iteration_steps(total)}
+    assert steps_of(scalars, "losses/deeps_loss") == [
+        s for s in iteration_steps(total) if s > SWITCH
+    ]
+    assert all(s <= SWITCH for s in steps_of(scalars, "losses/imitation_loss"))
+    assert steps_of(scalars, "losses/transition_loss") == iteration_steps(total)
+    assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "charts/policy_distance"))
+    assert all(v >= 0.0 for v in values_at(scalars, "losses/deeps_loss"))
+
+
+# Fresh networks of the tiny runs' sizes, to load the checkpoint into.
+NETWORK_BUILDERS = {
+    "agent": lambda m: m.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, 64),
+    "transition_model": lambda m: m.TransitionModel(64, NUM_ACTIONS, 32),
+    "reward_decoder": lambda m: m.RewardDecoder(64, 32),
+    "projection": lambda m: m.Projection(64, 32),
+}
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_saved_model(crossing_runs, config):
+    """--save-model writes the final networks' state dicts, which load into fresh networks."""
+    script, _, flags = CONFIGS[config]
+    run = crossing_runs(config, *([] if "--save-model" in flags else ["--save-model"]))
+    checkpoint = torch.load(run.path / "model.pt", map_location="cpu", weights_only=True)
+    assert set(checkpoint) == SAVED_NETWORKS[script]
+    for name, state in checkpoint.items():
+        live = run.namespace[name].state_dict()
+        assert set(state) == set(live), name
+        assert all(torch.equal(state[k], v) for k, v in live.items()), name
+        NETWORK_BUILDERS[name](MODULES[script]).load_state_dict(state)
+
+
+def logged(run: Run) -> str:
+    """The run's numbers (NaN-safe, order-free) minus wall-clock ones."""
+    numbers = {k: run.summary[k] for k in ("metrics", "eval_curve", "train_curve")}
+    numbers["scalars"] = {tag: v for tag, v in run.scalars.items() if tag != "charts/SPS"}
+    return json.dumps(numbers, sort_keys=True)
+
+
+def test_ppo_same_seed_same_numbers_other_seed_differs(crossing_runs):
+    first, again = crossing_runs("ppo"), crossing_runs("ppo", repeat=1)
+    assert logged(first) == logged(again)
+    other = crossing_runs("ppo", "--seed", "2")
+    assert other.summary["metrics"] != first.summary["metrics"]
+    assert logged(other) != logged(first)
+
+
+def test_deeps_same_seed_same_numbers(crossing_runs):
+    # The --save-model run is the same command plus the checkpoint (which draws no randomness).
+    assert logged(crossing_runs("deeps")) == logged(crossing_runs("deeps", "--save-model"))
+
+
+# ---------------------------------------------------------------------------------------------
+# A stand-in env with known rewards and ends: bootstrapping, stored next observations, ranking
+# ---------------------------------------------------------------------------------------------
+
+CYCLE_LENGTH, CYCLE_REWARD = 5, 0.75
+
+
+@pytest.fixture
+def cycle_run(monkeypatch, tmp_path):
+    """Runs a script on `CycleEnv` episodes (5 steps, reward 0.75 at the end) for 2 rollouts of
+    64 steps; learning rate 1e-12, so the final agent is the one that collected the rollout."""
+
+    def run(script: str, end_mode: str) -> dict:
+        monkeypatch.setattr(
+            envs,
+            "make_crossing",
+            lambda layouts=envs.TRAIN_LAYOUTS: CycleEnv(CYCLE_LENGTH, CYCLE_REWARD, end_mode),
+        )
+        argv = [*BASE_ARGS, "--total-timesteps", "128", "--eval-frequency", "128"]
+        argv += ["--learning-rate", "1e-12", "--run-dir", str(tmp_path), "--run-name", "c"]
+        if script in (DBC, DEEPS):
+            argv += SMALL_MODEL
+        return run_in_process(script, argv)
+
+    return run
+
+
+@pytest.mark.parametrize("end_mode", END_MODES)
+@pytest.mark.parametrize("script", CROSSING_SCRIPTS)
+def test_rewards_bootstrap_only_true_truncations(cycle_run, script, end_mode):
+    """Stored PPO rewards of the last rollout (global steps 65..128): at an episode end the env
+    reward, plus gamma * V(final obs) where the episode was truncated and not terminated. An
+    episode that reaches its goal on the time limit's last step (terminated and truncated, as
+    MiniGrid reports it) is terminal: it must not be bootstrapped."""
+    ns = cycle_run(script, end_mode)
+    agent, gamma = ns["agent"], ns["args"].gamma
+    steps = np.arange(NUM_STEPS, 2 * NUM_STEPS) + 1
+    ends = steps % CYCLE_LENGTH == 0
+    np.testing.assert_array_equal(ns["episode_ends"][:, 0].numpy(), ends.astype(np.float32))
+    with torch.no_grad():
+        # The agent did not move (learning rate 1e-12): its values are those of the rollout.
+        torch.testing.assert_close(agent.get_value(ns["obs"][:, 0])[:, 0], ns["values"][:, 0])
+        final_value = float(agent.get_value(torch.as_tensor(cycle_obs(CYCLE_LENGTH))[None]))
+    bootstrap = gamma * final_value if end_mode == "truncated" else 0.0
+    expected = np.where(ends, CYCLE_REWARD + bootstrap, 0.0)
+    np.testing.assert_allclose(ns["rewards"][:, 0].numpy(), expected, rtol=1e-6, atol=1e-6)
+    # No phantom step: the observation after an end is the next episode's first.
+    np.testing.assert_array_equal(ns["obs"][:, 0, 0].numpy(), (steps - 1) % CYCLE_LENGTH)
+    assert ns["summary"]["metrics"]["final_test_return"] == pytest.approx(CYCLE_REWARD)
+    assert ns["summary"]["metrics"]["final_train_return"] == pytest.approx(CYCLE_REWARD)
+
+
+@pytest.mark.parametrize("script", [DBC, DEEPS])
+def test_stored_next_observations_are_final_at_ends(cycle_run, script):
+    """DBC's and DeePS's models read each step's real next observation: the final one
+    (code 5) at an episode end, never the next episode's first (code 0); DBC's reward term
+    reads the env's reward, unbootstrapped."""
+    ns = cycle_run(script, "truncated")
+    steps = np.arange(NUM_STEPS, 2 * NUM_STEPS) + 1
+    expected_codes = (steps - 1) % CYCLE_LENGTH + 1
+    np.testing.assert_array_equal(ns["next_obs_buf"][:, 0, 0].numpy(), expected_codes)
+    assert torch.all(ns["next_obs_buf"][:, 0, 1] == 7)
+    if script == DBC:
+        expected = np.where(steps % CYCLE_LENGTH == 0, CYCLE_REWARD, 0.0)
+        np.testing.assert_allclose(ns["env_rewards"][:, 0].numpy(), expected)
+
+
+@pytest.mark.parametrize("script", [RAPID, DEEPS])
+def test_ranking_buffer_rows_are_the_episodes_steps(cycle_run, script):
+    """25 finished episodes of 5 steps: the buffer holds their (obs, action) rows in order, each
+    obs the one its action was taken in, scored 0.75 + 0.1 * 1 + 0.001 / sqrt(25)."""
+    ns = cycle_run(script, "terminated")
+    buffer, rows = ns["ranking_buffer"], 125
+    assert len(buffer) == rows and buffer.num_episodes == 25
+    np.testing.assert_array_equal(buffer.obs[:, 0], np.tile(np.arange(CYCLE_LENGTH), 25))
+    # Row r is global step r + 1; the last rollout holds steps 65..128 (its rows 64..124).
+    np.testing.assert_array_equal(buffer.actions[NUM_STEPS:], ns["actions"][: rows - NUM_STEPS, 0])
+    np.testing.assert_allclose(buffer.scores, CYCLE_REWARD + 0.1 + 0.001 / 5, rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------------------------
+
+BAD_FLAGS = [
+    (PPO, ["--num-minibatches", "0"], "--num-minibatches"),
+    (PPO, ["--learning-rate=-1"], "--learning-rate"),
+    (RAPID, ["--gamma", "2"], "--gamma"),
+    (RAPID, ["--imitation-steps=-1"], "--imitation-steps"),
+    (DBC, ["--reward-coef=-1"], "--reward-coef"),
+    (DEEPS, ["--aggregation-start=-5"], "--aggregation-start"),
+    (DEEPS, ["--num-steps", "10"], "--num-minibatches"),  # 4 minibatches do not divide 10
+]
+
+
+@pytest.mark.parametrize(
+    "script, argv, flag", BAD_FLAGS, ids=[f"{s[:-3]}{a[0]}" for s, a, _ in BAD_FLAGS]
+)
+def test_bad_values_stop_before_any_work(script, argv, flag, tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
+    message = exit_info.value.code
+    assert isinstance(message, str) and message.startswith("error: ") and flag in message
+    assert list(tmp_path.iterdir()) == [], "nothing may be written before the arguments pass"
+
+
+@pytest.mark.parametrize(
+    "script, argv, exit_code, flag",
+    [
+        (DEEPS, ["--aggregation-start", "-5"], 1, "--aggregation-start"),
+        (RAPID, ["--no-such"], 2, "--no-such"),
+    ],
+    ids=["deeps-negative-switch", "rapid-unknown-flag"],
+)
+def test_cli_exit_code_and_message(script, argv, exit_code, flag, tmp_path):
+    result = run_cli(script, *argv, cwd=tmp_path)
+    assert result.returncode == exit_code
+    assert flag in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("script", CROSSING_SCRIPTS)
+def test_docstring_run_commands_are_valid(script):
+    """Each `python <script> ...` line of the docstring parses, passes check_args and sets no
+    flag twice (a repeated flag silently keeps the last value)."""
+    module = MODULES[script]
+    commands = [
+        shlex.split(line)[2:]
+        for line in module.__doc__.splitlines()
+        if line.strip().startswith(f"python {script}")
+    ]
+    assert commands, "the docstring shows how to run the script"
+    for argv in commands:
+        flags = [a.split("=")[0] for a in argv if a.startswith("--")]
+        repeated = sorted({f for f in flags if flags.count(f) > 1})
+        assert not repeated, f"{script} docstring repeats {repeated}: {' '.join(argv)}"
+        assert module.check_args(tyro.cli(module.Args, args=argv)) == []

@@ -1,0 +1,679 @@
+"""Unit tests of the crossing scripts' module-level functions (SPEC sections 2.2, 6, 7, 8, 9):
+argument checks, vector envs and evaluation, the agent, GAE, RAPID's ranking buffer and
+imitation loss, DBC's losses and DeePS's policy distance, metric and loss, against hand values."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter, defaultdict
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from _crossing_helpers import (
+    NUM_ACTIONS,
+    ConstantAgent,
+    crossing_observations,
+    cycle_vector_env,
+)
+
+import dbc_ppo_crossing
+import deeps_ppo_crossing
+import envs
+import ppo_crossing
+import rapid_ppo
+
+torch.set_num_threads(1)
+
+PPO_MODULES = (ppo_crossing, rapid_ppo, dbc_ppo_crossing, deeps_ppo_crossing)
+RANKING_MODULES = (rapid_ppo, deeps_ppo_crossing)
+MODEL_MODULES = (dbc_ppo_crossing, deeps_ppo_crossing)
+
+
+def by_name(modules):
+    return pytest.mark.parametrize("module", modules, ids=lambda m: m.__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# check_args (SPEC 1: invalid values stop with one clear message naming the flag)
+# ---------------------------------------------------------------------------------------------
+
+BAD_VALUES = [
+    (ppo_crossing, "num_minibatches", 0),
+    (ppo_crossing, "learning_rate", -1.0),
+    (ppo_crossing, "gae_lambda", 1.5),
+    (rapid_ppo, "gamma", 2.0),
+    (rapid_ppo, "ranking_buffer_size", 0),
+    (rapid_ppo, "local_score_coef", -0.1),
+    (dbc_ppo_crossing, "bisim_coef", -0.5),
+    (dbc_ppo_crossing, "transition_hidden_dim", 0),
+    (deeps_ppo_crossing, "aggregation_start", -5),
+    (deeps_ppo_crossing, "projection_dim", 0),
+    (deeps_ppo_crossing, "imitation_batch_size", 0),
+]
+
+
+@pytest.mark.parametrize(
+    "module, field, value", BAD_VALUES, ids=[f"{m.__name__}-{f}" for m, f, _ in BAD_VALUES]
+)
+def test_check_args_names_the_bad_flag(module, field, value):
+    assert module.check_args(module.Args()) == []
+    errors = module.check_args(replace(module.Args(), **{field: value}))
+    flag = "--" + field.replace("_", "-")
+    assert len(errors) == 1, errors
+    assert errors[0].startswith(flag + " must ") and errors[0].endswith(f"got {value}")
+
+
+@by_name(PPO_MODULES)
+def test_check_args_minibatches_must_divide_the_batch(module):
+    errors = module.check_args(replace(module.Args(), num_envs=3, num_steps=10, num_minibatches=4))
+    assert errors == ["--num-minibatches must divide --num-envs x --num-steps"]
+
+
+@by_name(PPO_MODULES)
+def test_check_finite_names_the_loss(module):
+    values = module.check_finite({"value_loss": torch.tensor(0.5)}, 7)
+    assert values == {"value_loss": 0.5}
+    with pytest.raises(FloatingPointError, match="'policy_loss' became nan at step 7"):
+        module.check_finite(
+            {"value_loss": torch.tensor(0.5), "policy_loss": torch.tensor(float("nan"))}, 7
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Vector envs (SPEC 2.2, STYLE: same-step autoreset, no phantom step) and evaluation
+# ---------------------------------------------------------------------------------------------
+
+
+@by_name(PPO_MODULES)
+def test_same_step_autoreset_has_no_phantom_step(module):
+    """Replays each sub-env's episodes in a reference env: after an end the returned obs is
+    the new episode's first one (a fresh reset of the new layout), info["final_obs"] the final
+    one, and every layout drawn is a training layout (all 10 appear over ~100 episodes)."""
+    max_steps = (2, 3)  # short episodes: MiniGrid truncates at step_count >= max_steps
+    vec = module.make_vector_env([envs.TRAIN_LAYOUTS] * 2)
+    refs = [envs.make_crossing(envs.TRAIN_LAYOUTS) for _ in max_steps]
+    for env, ref, limit in zip(vec.envs, refs, max_steps):
+        assert env.env.layouts == envs.TRAIN_LAYOUTS  # RecordEpisodeStatistics(LayoutSampler)
+        env.unwrapped.max_steps = ref.unwrapped.max_steps = limit
+    obs, infos = vec.reset(seed=3)
+    layouts = [int(k) for k in infos["layout"]]
+    for i, ref in enumerate(refs):
+        np.testing.assert_array_equal(obs[i], ref.reset(options={"layout": layouts[i]})[0])
+    lengths, moved, rng = [0, 0], 0, np.random.default_rng(0)
+    for _ in range(150):
+        actions = rng.integers(0, NUM_ACTIONS, size=2)
+        obs, rewards, terminations, truncations, infos = vec.step(actions)
+        for i, ref in enumerate(refs):
+            ref_obs, ref_reward, ref_term, ref_trunc, _ = ref.step(int(actions[i]))
+            lengths[i] += 1
+            assert (terminations[i], truncations[i]) == (ref_term, ref_trunc)
+            assert rewards[i] == pytest.approx(ref_reward)
+            if not (ref_term or ref_trunc):
+                assert "_final_obs" not in infos or not infos["_final_obs"][i]
+                np.testing.assert_array_equal(obs[i], ref_obs)
+                continue
+            np.testing.assert_array_equal(infos["final_obs"][i], ref_obs)
+            assert infos["final_info"]["episode"]["l"][i] == lengths[i] <= max_steps[i]
+            layouts.append(int(infos["layout"][i]))
+            np.testing.assert_array_equal(obs[i], ref.reset(options={"layout": layouts[-1]})[0])
+            moved += not np.array_equal(obs[i], infos["final_obs"][i])
+            lengths[i] = 0
+    assert len(layouts) > 100 and moved > 50  # the check tells final and first views apart
+    assert set(layouts) == set(envs.TRAIN_LAYOUTS)
+    vec.close()
+
+
+@by_name(PPO_MODULES)
+def test_evaluate_counts_the_first_episode_of_each_env(module):
+    """Env i pays rewards[i] on step lengths[i]; shorter envs restart and pay again while the
+    longest runs, which must not count."""
+    eval_envs = cycle_vector_env(lengths=(2, 5, 3), rewards=(0.25, 1.0, 0.5))
+    returns = module.evaluate(ConstantAgent(), eval_envs, seed=0, device="cpu")
+    np.testing.assert_allclose(returns, [0.25, 1.0, 0.5])
+    assert returns.shape == (3,)
+
+
+def test_evaluate_on_the_test_layouts():
+    """One return per eval env, in [0, 1]; the eval envs show only their test layout."""
+    layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(2)]
+    eval_envs = ppo_crossing.make_vector_env(layouts)
+    for env in eval_envs.envs:
+        env.unwrapped.max_steps = 12
+    torch.manual_seed(0)
+    agent = ppo_crossing.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS)
+    returns = ppo_crossing.evaluate(agent, eval_envs, seed=5, device="cpu")
+    assert returns.shape == (6,)
+    assert np.all((returns >= 0.0) & (returns <= 1.0))
+    assert [env.env.layout for env in eval_envs.envs] == [k for (k,) in layouts]
+    _, infos = eval_envs.reset(seed=9)
+    assert list(infos["layout"]) == [k for (k,) in layouts]
+
+
+# ---------------------------------------------------------------------------------------------
+# Agent (SPEC 6)
+# ---------------------------------------------------------------------------------------------
+
+
+@by_name(PPO_MODULES)
+def test_agent_architecture_and_init(module):
+    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS)
+    shapes = [tuple(p.shape) for p in agent.parameters()]
+    assert shapes == [(64, 147), (64,), (64, 64), (64,), (7, 64), (7,), (1, 64), (1,)]
+    assert [type(m).__name__ for m in agent.encoder] == ["Linear", "Tanh", "Linear", "Tanh"]
+    # Orthogonal rows scaled by the gains: sqrt(2) (encoder), 0.01 (policy), 1 (value).
+    for layer, gain in ((agent.encoder[2], math.sqrt(2)), (agent.actor, 0.01), (agent.critic, 1)):
+        w = layer.weight.detach()
+        torch.testing.assert_close(w @ w.T, gain**2 * torch.eye(w.shape[0]), atol=1e-5, rtol=0)
+        assert torch.count_nonzero(layer.bias) == 0
+
+
+@by_name(PPO_MODULES)
+@pytest.mark.parametrize(
+    "bias", [(0.0, 1.0, 2.0, -1.0), (-60.0, 0.0, 0.5, -60.0)], ids=["spread", "two-actions"]
+)
+def test_sampled_actions_follow_softmax(module, bias):
+    torch.manual_seed(0)
+    agent = module.Agent(obs_dim=5, num_actions=4, hidden_dim=8)
+    with torch.no_grad():
+        agent.actor.weight.zero_()
+        agent.actor.bias.copy_(torch.tensor(bias))
+    n = 20_000
+    with torch.no_grad():
+        actions, _, _, _, _ = agent.get_action_and_value(torch.randn(n, 5))
+    assert actions.shape == (n,) and actions.dtype == torch.long
+    counts = torch.bincount(actions, minlength=4).double()
+    probs = torch.softmax(torch.tensor(bias, dtype=torch.float64), dim=0)
+    support = probs > 1e-12
+    assert torch.all(counts[~support] == 0)  # probability e^-60: never drawn
+    expected = n * probs[support]
+    chi2 = float(((counts[support] - expected) ** 2 / expected).sum())
+    assert chi2 < 25.0, (counts, expected)  # <= 3 degrees of freedom: p < 2e-5
+
+
+@by_name(PPO_MODULES)
+def test_log_prob_entropy_value_match_categorical(module):
+    torch.manual_seed(1)
+    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, hidden_dim=16)
+    with torch.no_grad():
+        agent.actor.weight.mul_(300.0)  # a peaked policy, not the near-uniform init
+    x, given = torch.randn(32, 6), torch.randint(0, NUM_ACTIONS, (32,))
+    action, log_prob, entropy, value, h = agent.get_action_and_value(x, given)
+    dist = torch.distributions.Categorical(logits=agent.actor(agent.encoder(x)))
+    assert torch.equal(action, given)
+    assert log_prob.shape == entropy.shape == (32,) and value.shape == (32, 1)
+    torch.testing.assert_close(log_prob, dist.log_prob(given))
+    torch.testing.assert_close(entropy, dist.entropy())
+    assert float(entropy.detach().min()) < 0.5 * math.log(
+        NUM_ACTIONS
+    )  # the peaked policy is tested
+    torch.testing.assert_close(h, agent.encoder(x))
+    torch.testing.assert_close(value, agent.get_value(x))
+    # A sampled action's log-probability is that of the action returned.
+    sampled, sampled_log_prob, _, _, _ = agent.get_action_and_value(x)
+    torch.testing.assert_close(sampled_log_prob, dist.log_prob(sampled))
+
+
+# ---------------------------------------------------------------------------------------------
+# GAE (SPEC 6: truncation bootstraps V(final obs) through the reward; no bootstrap across ends)
+# ---------------------------------------------------------------------------------------------
+
+GAMMA, LAMBDA = 0.9, 0.8  # gamma * lambda = 0.72
+# Env 0: step 1 is truncated (its reward 2.3 = 0.5 + 0.9 * V(final obs) with V(final obs) = 2),
+# step 3 terminates. Env 1 runs through all five steps.
+GAE_REWARDS = [[0.1, 0.0], [2.3, 0.0], [0.0, 0.0], [1.0, 0.0], [0.4, 1.0]]
+GAE_VALUES = [[1.0, 0.5], [2.0, 0.5], [0.5, 0.5], [1.5, 0.5], [0.2, 0.5]]
+GAE_ENDS = [[0, 0], [1, 0], [0, 0], [1, 0], [0, 0]]
+GAE_NEXT_VALUE = [3.0, 1.0]
+# Env 0, backwards:  t4  delta = 0.4 + 0.9*3.0 - 0.2 = 2.9                      A4 = 2.9
+#                    t3  (end) delta = 1.0 - 1.5 = -0.5                          A3 = -0.5
+#                    t2  delta = 0 + 0.9*1.5 - 0.5 = 0.85,   A2 = 0.85 + 0.72*(-0.5) = 0.49
+#                    t1  (end) delta = 2.3 - 2.0 = 0.3                           A1 = 0.3
+#                    t0  delta = 0.1 + 0.9*2.0 - 1.0 = 0.9,  A0 = 0.9 + 0.72*0.3 = 1.116
+# Env 1:             t4  delta = 1 + 0.9*1.0 - 0.5 = 1.4                         A4 = 1.4
+#                    t<4 delta = 0 + 0.9*0.5 - 0.5 = -0.05,  A_t = -0.05 + 0.72*A_{t+1}
+ENV1_ADV = [1.4]
+for _ in range(4):
+    ENV1_ADV.insert(0, -0.05 + 0.72 * ENV1_ADV[0])
+GAE_ADVANTAGES = [[a0, a1] for a0, a1 in zip([1.116, 0.3, 0.49, -0.5, 2.9], ENV1_ADV)]
+
+
+def gae(module, rewards=GAE_REWARDS, values=GAE_VALUES):
+    t = torch.tensor
+    return module.compute_gae(
+        t(rewards), t(values), t(GAE_ENDS, dtype=torch.float32), t(GAE_NEXT_VALUE), GAMMA, LAMBDA
+    )
+
+
+@by_name(PPO_MODULES)
+def test_compute_gae_hand_values(module):
+    np.testing.assert_allclose(ENV1_ADV, [0.245651584, 0.4106272, 0.63976, 0.958, 1.4])
+    advantages, returns = gae(module)
+    assert advantages.shape == returns.shape == (5, 2)
+    np.testing.assert_allclose(advantages.numpy(), GAE_ADVANTAGES, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        returns.numpy(), np.add(GAE_ADVANTAGES, GAE_VALUES), rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(returns[:, 0].numpy(), [2.116, 2.3, 0.99, 1.0, 3.1], rtol=1e-6)
+
+
+@by_name(PPO_MODULES)
+def test_compute_gae_does_not_bootstrap_across_episode_ends(module):
+    """Env 0 ends at steps 1 and 3. Changing its rewards and values from step 2 on leaves its
+    advantages at steps 0-1 alone; changing the value after the rollout moves only step 4."""
+    advantages, _ = gae(module)
+    rewards = [[r0 + 5.0 * (t >= 2), r1] for t, (r0, r1) in enumerate(GAE_REWARDS)]
+    values = [[v0 - 3.0 * (t >= 2), v1] for t, (v0, v1) in enumerate(GAE_VALUES)]
+    changed, _ = gae(module, rewards, values)
+    torch.testing.assert_close(changed[:2, 0], advantages[:2, 0])
+    assert torch.all((changed[2:, 0] - advantages[2:, 0]).abs() > 1.0)
+    torch.testing.assert_close(changed[:, 1], advantages[:, 1])
+    t = torch.tensor
+    shifted, _ = module.compute_gae(
+        t(GAE_REWARDS), t(GAE_VALUES), t(GAE_ENDS, dtype=torch.float32), t([13.0, 1.0]), 0.9, 0.8
+    )
+    torch.testing.assert_close(shifted[:4], advantages[:4])
+    assert float(shifted[4, 0] - advantages[4, 0]) == pytest.approx(0.9 * 10.0, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# RAPID's ranking buffer (SPEC 7)
+# ---------------------------------------------------------------------------------------------
+
+COEFS = (1.0, 0.1, 0.001)
+
+
+def episode(*codes: int, obs_dim: int = 4) -> np.ndarray:
+    """Observations with first value `code` (integer codes as float32, like crossing's)."""
+    obs = np.zeros((len(codes), obs_dim), dtype=np.float32)
+    obs[:, 0] = codes
+    return obs
+
+
+def score(ret: float, counts_of_rows: list[int], local: float) -> float:
+    """S = 1.0 R + 0.1 local + 0.001 mean_t 1/sqrt(N(o_t))."""
+    novelty = np.mean([1 / math.sqrt(n) for n in counts_of_rows])
+    return COEFS[0] * ret + COEFS[1] * local + COEFS[2] * novelty
+
+
+@by_name(RANKING_MODULES)
+def test_local_score_is_distinct_over_length(module):
+    buf = module.RankingBuffer(capacity=20, obs_dim=4, coefs=(0.0, 1.0, 0.0))
+    buf.insert(episode(1, 1, 2, 2), np.array([0, 1, 2, 3]), 1.0)
+    np.testing.assert_allclose(buf.local, [0.5] * 4)
+    np.testing.assert_allclose(buf.scores, [0.5] * 4)
+    buf.insert(episode(3, 1, 4), np.array([0, 1, 2]), 0.0)  # 3 distinct of 3
+    np.testing.assert_allclose(buf.scores, [0.5] * 4 + [1.0] * 3)
+    assert buf.scores.shape == (len(buf),) == (7,)
+
+
+@by_name(RANKING_MODULES)
+def test_scores_count_dropped_episodes_and_are_recomputed(module):
+    """Capacity 5. Observations a..e are codes 1..5:
+    ep0 [a, b] R=0     ep1 [a, c, c] R=1     ep2 [d, e] R=0.5     ep3 [a, d] R=0
+    ep2 overflows the buffer (7 rows): ep0 scores lowest and is dropped; ep3 is dropped too.
+    N(a) = 3 counts ep0 and ep3 although neither is retained."""
+    a, b, c, d, e = 1, 2, 3, 4, 5
+    buf = module.RankingBuffer(capacity=5, obs_dim=4, coefs=COEFS)
+    buf.insert(episode(a, b), np.array([0, 1]), 0.0)
+    buf.insert(episode(a, c, c), np.array([2, 3, 4]), 1.0)
+    np.testing.assert_allclose(
+        buf.scores, [score(0.0, [2, 1], 1.0)] * 2 + [score(1.0, [2, 2, 2], 2 / 3)] * 3
+    )
+    buf.insert(episode(d, e), np.array([5, 6]), 0.5)
+    ep1_before, ep2_before = score(1.0, [2, 2, 2], 2 / 3), score(0.5, [1, 1], 1.0)
+    np.testing.assert_array_equal(buf.obs[:, 0], [a, c, c, d, e])
+    np.testing.assert_allclose(buf.scores, [ep1_before] * 3 + [ep2_before] * 2)
+
+    buf.insert(episode(a, d), np.array([0, 1]), 0.0)
+    assert len(buf) == 5 and buf.num_episodes == 4
+    np.testing.assert_array_equal(buf.obs[:, 0], [a, c, c, d, e])
+    np.testing.assert_array_equal(buf.actions, [2, 3, 4, 5, 6])
+    counts = buf.counts[buf.observation_ids(episode(a, b, c, d, e))]
+    np.testing.assert_array_equal(counts, [3, 1, 2, 2, 1])
+    # By hand: ep1 = 1 + 0.1 * 2/3 + 0.001 * (1/sqrt(3) + 2/sqrt(2)) / 3,
+    #          ep2 = 0.5 + 0.1 * 1 + 0.001 * (1/sqrt(2) + 1/sqrt(1)) / 2.
+    ep1 = 1 + 0.1 * 2 / 3 + 0.001 * (1 / math.sqrt(3) + 2 / math.sqrt(2)) / 3
+    ep2 = 0.6 + 0.001 * (1 / math.sqrt(2) + 1) / 2
+    np.testing.assert_allclose(buf.scores, [ep1] * 3 + [ep2] * 2, rtol=1e-12)
+    # The retained episodes' scores changed with the later episode's observations.
+    assert ep1 < ep1_before - 1e-5 and ep2 < ep2_before - 1e-4
+
+
+class ReferenceRanking:
+    """The ranking rule written out row by row: all scores recomputed at each insert, then the
+    best `capacity` rows kept (ties: the older row), in insertion order."""
+
+    def __init__(self, capacity: int):
+        self.capacity, self.rows, self.scores = capacity, [], []
+        self.counts: Counter = Counter()
+        self.num_episodes = 0
+
+    def insert(self, obs: np.ndarray, actions: np.ndarray, ret: float) -> None:
+        keys = [tuple(row) for row in obs]
+        self.counts.update(keys)
+        local = len(set(keys)) / len(keys)
+        self.rows += [(self.num_episodes, k, a, ret, local) for k, a in zip(keys, actions)]
+        self.num_episodes += 1
+        novelty = defaultdict(list)
+        for ep, key, _, _, _ in self.rows:
+            novelty[ep].append(1 / math.sqrt(self.counts[key]))
+        scores = [
+            COEFS[0] * ret + COEFS[1] * local + COEFS[2] * np.mean(novelty[ep])
+            for ep, _, _, ret, local in self.rows
+        ]
+        best = sorted(range(len(scores)), key=lambda i: (-scores[i], i))[: self.capacity]
+        self.rows = [self.rows[i] for i in sorted(best)]
+        self.scores = [scores[i] for i in sorted(best)]
+
+
+@by_name(RANKING_MODULES)
+def test_buffer_keeps_the_best_rows_within_capacity(module):
+    """Many random episodes over a small observation alphabet (so counts change everywhere):
+    after every insert the buffer holds exactly the reference's rows, scores and actions."""
+    rng = np.random.default_rng(0)
+    capacity = 60
+    buf, ref = module.RankingBuffer(capacity, 4, COEFS, seed=0), ReferenceRanking(capacity)
+    total = 0
+    for _ in range(150):
+        length = int(rng.integers(1, 26))
+        obs = np.zeros((length, 4), dtype=np.float32)
+        obs[:, :2] = rng.integers(0, 6, size=(length, 2))
+        actions = rng.integers(0, NUM_ACTIONS, size=length)
+        ret = float(rng.uniform(0.0, 0.3))
+        buf.insert(obs, actions, ret)
+        ref.insert(obs, actions, ret)
+        total += length
+        assert len(buf) == len(ref.rows) == min(total, capacity)
+        np.testing.assert_allclose(buf.scores, ref.scores, rtol=1e-12)
+        np.testing.assert_array_equal(buf.obs, np.array([k for _, k, _, _, _ in ref.rows]))
+        np.testing.assert_array_equal(buf.actions, [a for _, _, a, _, _ in ref.rows])
+    assert buf.num_episodes == 150
+
+
+@by_name(RANKING_MODULES)
+def test_sample_draws_retained_rows_with_their_actions(module):
+    """Each observation code k is stored with action k % 7; episodes of low return are cut,
+    their storage slots reused, and samples only ever show retained (obs, action) rows."""
+    buf = module.RankingBuffer(capacity=30, obs_dim=4, coefs=COEFS, seed=3)
+    rng = np.random.default_rng(1)
+    for ep in range(12):
+        codes = np.arange(ep * 10, ep * 10 + 8)
+        buf.insert(episode(*codes), codes % NUM_ACTIONS, float(rng.uniform()))
+    assert len(buf) == 30
+    retained = set(buf.obs[:, 0].astype(int))
+    obs, actions = buf.sample(6000)
+    assert obs.shape == (6000, 4) and actions.shape == (6000,)
+    codes = obs[:, 0].astype(int)
+    assert set(codes) == retained  # every retained row is drawn, nothing else
+    np.testing.assert_array_equal(actions, codes % NUM_ACTIONS)
+    # Uniform over rows (codes are distinct here): 200 expected per row, sd ~14.
+    counts = np.bincount(codes)[sorted(retained)]
+    assert counts.min() > 200 - 6 * 14 and counts.max() < 200 + 6 * 14
+
+
+@by_name(RANKING_MODULES)
+def test_observation_ids_are_stable_and_distinct(module):
+    obs = crossing_observations(400, seed=2)
+    buf = module.RankingBuffer(capacity=100, obs_dim=envs.CROSSING_OBS_DIM)
+    ids = buf.observation_ids(obs)
+    distinct_rows, inverse = np.unique(obs, axis=0, return_inverse=True)
+    assert 20 < len(distinct_rows) < 400  # real crossing views repeat
+    assert len(np.unique(ids)) == len(distinct_rows)
+    # Equal rows share an id, distinct rows get distinct ids.
+    for group in range(len(distinct_rows)):
+        assert len(set(ids[inverse.ravel() == group])) == 1
+    for start in range(0, 400, 50):
+        buf.insert(obs[start : start + 50], np.zeros(50, dtype=np.int64), 0.0)
+    np.testing.assert_array_equal(buf.observation_ids(obs[::-1]), ids[::-1])
+    # N(o) counts every inserted row, those of the dropped episodes too (capacity 100 < 400).
+    assert len(buf) == 100
+    np.testing.assert_array_equal(buf.counts[ids], np.bincount(inverse.ravel())[inverse.ravel()])
+    # A one-code change is another observation.
+    changed = obs[:1].copy()
+    changed[0, 100] += 1
+    assert buf.observation_ids(changed)[0] not in ids
+
+
+@by_name(RANKING_MODULES)
+def test_insert_time_into_a_full_buffer(module):
+    """Prints the time of one insert (a 324-step episode) into a full 10,000-row buffer of real
+    crossing observations; only checks that the buffer stays full."""
+    obs = crossing_observations(3000, seed=4)
+    rng = np.random.default_rng(5)
+    buf = module.RankingBuffer(10_000, envs.CROSSING_OBS_DIM, COEFS)
+
+    def random_episode(length: int = 324):
+        start = int(rng.integers(0, len(obs) - length))
+        return obs[start : start + length], rng.integers(0, NUM_ACTIONS, size=length)
+
+    while len(buf) < 10_000:
+        buf.insert(*random_episode(), float(rng.uniform()))
+    times = []
+    for _ in range(5):
+        rows, actions = random_episode()
+        start = time.perf_counter()
+        buf.insert(rows, actions, float(rng.uniform()))
+        times.append(time.perf_counter() - start)
+    assert len(buf) == 10_000
+    print(
+        f"\n{module.__name__}.RankingBuffer.insert into a full 10,000-row buffer: "
+        f"median {1e3 * np.median(times):.2f} ms, max {1e3 * max(times):.2f} ms"
+    )
+
+
+@by_name(RANKING_MODULES)
+def test_imitation_loss_is_cross_entropy(module):
+    torch.manual_seed(2)
+    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, hidden_dim=16)
+    obs, actions = torch.randn(10, 6), torch.randint(0, NUM_ACTIONS, (10,))
+    loss = module.imitation_loss(agent, obs, actions)
+    log_pi = torch.log_softmax(agent.actor(agent.encoder(obs)), dim=-1)
+    hand = -sum(log_pi[i, actions[i]].item() for i in range(10)) / 10
+    assert loss.shape == () and loss.item() == pytest.approx(hand, rel=1e-6)
+    loss.backward()
+    assert agent.encoder[0].weight.grad.abs().sum() > 0
+    assert agent.critic.weight.grad is None or agent.critic.weight.grad.abs().sum() == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward model and DBC's losses (SPEC 8, section 4's loss)
+# ---------------------------------------------------------------------------------------------
+
+
+@by_name(MODEL_MODULES)
+def test_transition_model_reads_a_one_hot_action(module):
+    torch.manual_seed(3)
+    model = module.TransitionModel(feature_dim=64, num_actions=NUM_ACTIONS, hidden_dim=512)
+    assert [tuple(p.shape) for p in model.parameters()][:4] == [(512, 71), (512,), (512,), (512,)]
+    assert [type(m).__name__ for m in model.net] == ["Linear", "LayerNorm", "ReLU", "Linear"]
+    h, actions = torch.randn(5, 64), torch.tensor([0, 6, 3, 3, 1])
+    out = model(h, actions)
+    assert out.shape == (5, 64)
+    onehot = torch.zeros(5, NUM_ACTIONS)
+    onehot[torch.arange(5), actions] = 1.0
+    torch.testing.assert_close(out, model.net(torch.cat([h, onehot], dim=1)))
+
+
+def test_reward_decoder_shape():
+    decoder = dbc_ppo_crossing.RewardDecoder(64, 512)
+    assert [type(m).__name__ for m in decoder.net] == ["Linear", "LayerNorm", "ReLU", "Linear"]
+    assert decoder(torch.randn(3, 64)).shape == (3, 1)
+
+
+def test_bisimulation_loss_hand_value():
+    """Pairs (0, 1) and (1, 0), gamma 0.5, Huber H (0.5 x^2 below 1, |x| - 0.5 above):
+    target_k = H(0.5) + 0.5 H([-2, -0.5]) = 0.125 + 0.5 [1.5, 0.125] = [0.875, 0.1875]
+    H(h_0 - h_1) = H([-0.5, -3]) = [0.125, 2.5]
+    loss = mean([(0.125 - 0.875)^2, (2.5 - 0.1875)^2]) = (0.5625 + 5.34765625) / 2."""
+    h = torch.tensor([[0.0, 0.0], [0.5, 3.0]], requires_grad=True)
+    rewards = torch.tensor([[0.5], [0.0]])
+    pred_next_h = torch.tensor([[0.0, 0.0], [2.0, 0.5]], requires_grad=True)
+    loss = dbc_ppo_crossing.bisimulation_loss(h, rewards, pred_next_h, 0.5, torch.tensor([1, 0]))
+    assert loss.shape == ()
+    assert loss.item() == pytest.approx((0.5625 + 5.34765625) / 2, rel=1e-6)
+    loss.backward()
+    assert pred_next_h.grad is None  # the target carries no gradient
+    assert h.grad.abs().sum() > 0
+
+
+def model_batch(module, seed: int, batch: int = 8, feature_dim: int = 16):
+    """A forward model and a minibatch (h with gradient, next_h, actions, a permutation)."""
+    torch.manual_seed(seed)
+    model = module.TransitionModel(feature_dim, NUM_ACTIONS, 32)
+    h = torch.randn(batch, feature_dim, requires_grad=True)
+    next_h, actions = torch.randn(batch, feature_dim), torch.randint(0, NUM_ACTIONS, (batch,))
+    return model, h, next_h, actions, torch.randperm(batch)
+
+
+def check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions) -> torch.Tensor:
+    """The losses are the expected scalars; transition_loss is 0.5 mean (T(h, a) - next_h)^2."""
+    assert set(losses) == keys
+    assert all(v.shape == () and torch.isfinite(v) for v in losses.values())
+    pred = model(h, actions)
+    torch.testing.assert_close(losses["transition_loss"], 0.5 * ((pred - next_h) ** 2).mean())
+    return pred
+
+
+def test_dbc_representation_losses():
+    model, h, next_h, actions, perm = model_batch(dbc_ppo_crossing, seed=4)
+    decoder, rewards = dbc_ppo_crossing.RewardDecoder(16, 32), torch.rand(8)
+    losses = dbc_ppo_crossing.representation_losses(
+        h, next_h, actions, rewards, model, decoder, 0.99, perm
+    )
+    keys = {"bisim_loss", "transition_loss", "reward_loss"}
+    pred = check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
+    torch.testing.assert_close(losses["reward_loss"], ((decoder(pred)[:, 0] - rewards) ** 2).mean())
+    torch.testing.assert_close(
+        losses["bisim_loss"],
+        dbc_ppo_crossing.bisimulation_loss(h, rewards[:, None], pred, 0.99, perm),
+    )
+    # The bisimulation loss trains the encoder's output, not the forward model.
+    losses["bisim_loss"].backward()
+    assert h.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.parameters())
+
+
+# ---------------------------------------------------------------------------------------------
+# DeePS (SPEC 9)
+# ---------------------------------------------------------------------------------------------
+
+TV = deeps_ppo_crossing.total_variation
+LATENT_DISTANCE = deeps_ppo_crossing.latent_distance
+EXPECTED_NEXT_DISTANCE = deeps_ppo_crossing.expected_next_distance
+
+
+def test_total_variation():
+    p = torch.tensor([[0.2, 0.3, 0.5], [1.0, 0.0, 0.0]])
+    q = torch.tensor([[0.5, 0.3, 0.2], [0.0, 0.0, 1.0]])
+    torch.testing.assert_close(TV(p, q), torch.tensor([0.3, 1.0]))  # hand: 0.5 (0.3 + 0 + 0.3)
+    torch.testing.assert_close(TV(q, p), TV(p, q))
+    torch.testing.assert_close(TV(p, p), torch.zeros(2))
+    random = torch.softmax(torch.randn(100, NUM_ACTIONS), dim=-1)
+    distances = TV(random, random.flip(0))
+    assert distances.shape == (100,) and torch.all((distances >= 0) & (distances <= 1))
+
+
+def test_latent_distance():
+    u, v = torch.tensor([[0.0, 1.0, -1.0]]), torch.tensor([[0.5, -1.0, -1.0]])
+    torch.testing.assert_close(LATENT_DISTANCE(u, v), torch.tensor([2.5 / 3]))
+
+
+# (B=2, A=2, K=2): batch 0 mixes actions, batch 1 is one-hot on both sides.
+PROBS_I = torch.tensor([[0.25, 0.75], [1.0, 0.0]])
+PROBS_J = torch.tensor([[0.5, 0.5], [0.0, 1.0]])
+NEXT_Z_I = torch.tensor([[[0.0, 0.0], [1.0, 1.0]], [[0.5, -0.5], [2.0, 2.0]]])
+NEXT_Z_J = torch.tensor([[[0.0, 1.0], [2.0, 2.0]], [[3.0, 3.0], [0.5, 0.5]]])
+
+
+def test_expected_next_distance_hand_value():
+    """Batch 0: d(z'_0, w'_0) = 0.5, d(z'_0, w'_1) = 2, d(z'_1, w'_0) = 0.5, d(z'_1, w'_1) = 1;
+    W = .25*.5*.5 + .25*.5*2 + .75*.5*.5 + .75*.5*1 = 0.875.
+    Batch 1 (one-hot): W = d(z'_{1,0}, w'_{1,1}) = mean(|0.5-0.5|, |-0.5-0.5|) = 0.5."""
+    w = EXPECTED_NEXT_DISTANCE(PROBS_I, PROBS_J, NEXT_Z_I, NEXT_Z_J)
+    torch.testing.assert_close(w, torch.tensor([0.875, 0.5]))
+    # Not the distance of the policy-weighted means (SPEC 9's Decision): 0.5 for batch 0.
+    mean_i = (PROBS_I[:, :, None] * NEXT_Z_I).sum(1)
+    mean_j = (PROBS_J[:, :, None] * NEXT_Z_J).sum(1)
+    assert float(LATENT_DISTANCE(mean_i, mean_j)[0]) == pytest.approx(0.5)
+
+
+def test_expected_next_distance_with_one_hot_policies_is_the_plain_distance():
+    torch.manual_seed(5)
+    a_i, a_j = torch.randint(0, NUM_ACTIONS, (6,)), torch.randint(0, NUM_ACTIONS, (6,))
+    next_z_i, next_z_j = torch.randn(6, NUM_ACTIONS, 4), torch.randn(6, NUM_ACTIONS, 4)
+    onehot_i, onehot_j = F.one_hot(a_i, NUM_ACTIONS).float(), F.one_hot(a_j, NUM_ACTIONS).float()
+    rows = torch.arange(6)
+    torch.testing.assert_close(
+        EXPECTED_NEXT_DISTANCE(onehot_i, onehot_j, next_z_i, next_z_j),
+        LATENT_DISTANCE(next_z_i[rows, a_i], next_z_j[rows, a_j]),
+    )
+
+
+def test_projection_is_tanh_of_layer_norm():
+    projection = deeps_ppo_crossing.Projection(64, 32)
+    assert [type(m).__name__ for m in projection.net] == ["Linear", "LayerNorm", "Tanh"]
+    h = 50 * torch.randn(20, 64)
+    z = projection(h)
+    assert z.shape == (20, 32) and torch.all(z.abs() < 1)
+    linear, norm, _ = projection.net
+    torch.testing.assert_close(
+        z, torch.tanh(F.layer_norm(linear(h), (32,), norm.weight, norm.bias))
+    )
+
+
+def test_next_latents_project_each_action():
+    torch.manual_seed(6)
+    model = deeps_ppo_crossing.TransitionModel(16, NUM_ACTIONS, 32)
+    projection = deeps_ppo_crossing.Projection(16, 8)
+    h = torch.randn(3, 16)
+    next_z = deeps_ppo_crossing.next_latents(model, projection, h)
+    assert next_z.shape == (3, NUM_ACTIONS, 8)
+    for a in range(NUM_ACTIONS):
+        torch.testing.assert_close(
+            next_z[:, a], projection(model(h, torch.full((3,), a, dtype=torch.long)))
+        )
+
+
+def test_deeps_loss_hand_value_and_stopped_target():
+    """Pairs (0, 1), (1, 0), gamma 0.5, probs [[.25, .75], [1, 0]]:
+    d(z_0, z_1) = mean(1, 0.5) = 0.75;  D = 0.5 (0.75 + 0.75) = 0.75;
+    W = .25 d([0,0], [.5,-.5]) + .75 d([1,1], [.5,-.5]) = .25*.5 + .75*1 = 0.875 (both pairs);
+    target = 0.5*0.75 + 0.5*0.875 = 0.8125;  loss = (0.75 - 0.8125)^2 = 0.00390625."""
+    z = torch.tensor([[0.0, 0.0], [1.0, 0.5]], requires_grad=True)
+    next_z = NEXT_Z_I.clone().requires_grad_(True)
+    probs = PROBS_I.clone().requires_grad_(True)
+    perm = torch.tensor([1, 0])
+    loss = deeps_ppo_crossing.deeps_loss(z, next_z, probs, 0.5, perm)
+    assert loss.shape == ()
+    assert loss.item() == pytest.approx(0.00390625, rel=1e-6)
+    loss.backward()
+    assert next_z.grad is None and probs.grad is None  # no gradient through the target
+    z_const = z.detach().clone().requires_grad_(True)
+    ((LATENT_DISTANCE(z_const, z_const[perm]) - 0.8125) ** 2).mean().backward()
+    torch.testing.assert_close(z.grad, z_const.grad)
+
+
+@pytest.mark.parametrize("aggregating", [False, True])
+def test_deeps_representation_losses(aggregating):
+    model, h, next_h, actions, perm = model_batch(deeps_ppo_crossing, seed=7)
+    projection = deeps_ppo_crossing.Projection(16, 8)
+    probs = torch.softmax(torch.randn(8, NUM_ACTIONS), dim=-1)
+    losses = deeps_ppo_crossing.representation_losses(
+        h, next_h, actions, probs, model, projection, 0.99, perm, aggregating
+    )
+    keys = {"transition_loss", "policy_distance"} | ({"deeps_loss"} if aggregating else set())
+    check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
+    torch.testing.assert_close(losses["policy_distance"], TV(probs, probs[perm]).mean())
+    if aggregating:
+        next_z = deeps_ppo_crossing.next_latents(model, projection, h)
+        hand = deeps_ppo_crossing.deeps_loss(projection(h), next_z, probs, 0.99, perm)
+        torch.testing.assert_close(losses["deeps_loss"], hand)
+        # The DeePS loss trains encoder output and projection, not the forward model.
+        losses["deeps_loss"].backward()
+        assert h.grad.abs().sum() > 0
+        assert projection.net[0].weight.grad.abs().sum() > 0
+        assert all(p.grad is None for p in model.parameters())

@@ -151,13 +151,20 @@ def build_grid(
 
 
 def run_job(job: Job, cwd: str) -> int:
-    """Runs one job with one torch thread, its output into its log file; returns the exit code."""
+    """Runs one job with one torch thread, its output into its log file; returns the exit code.
+
+    A command that cannot start returns 127 with the reason in its log (the sweep goes on).
+    """
     job.log_path.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     with open(job.log_path, "w") as log:
-        return subprocess.run(
-            job.command, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT
-        ).returncode
+        try:
+            return subprocess.run(
+                job.command, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT
+            ).returncode
+        except OSError as error:
+            log.write(f"could not start {job.command[:2]}: {error}\n")
+            return 127
 
 
 def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:

@@ -119,7 +119,11 @@ class Args:
     transition_hidden_dim: int = 512
     """hidden width of the forward model and reward decoder"""
     intrinsic_reward: bool = False
-    """if toggled, the stored reward adds 2 * min(forward-model error, 0.1) (never in evaluation)"""
+    """if toggled, the stored reward adds coef * min(forward-model error, cap) (never in evaluation)"""
+    intrinsic_coef: float = 2.0
+    """scale of the intrinsic reward (Kemertas & Aumentado-Armstrong 2021)"""
+    intrinsic_cap: float = 0.1
+    """cap of the forward-model error in the intrinsic reward"""
     latent_constraint: Literal["none", "normalize"] = "none"
     """normalize: phi(s) and T's output are rescaled into the L2 ball of radius 0.5 / (1 - gamma)"""
 
@@ -156,6 +160,9 @@ def check_args(args: Args) -> list[str]:
         "learning_starts": (lambda v: v >= 0, "be >= 0"),
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
         "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
+        "bisim_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "intrinsic_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "intrinsic_cap": (lambda v: v >= 0.0, "be >= 0"),
         **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
     }
     return [
@@ -355,10 +362,15 @@ def intrinsic_reward(
     obs: torch.Tensor,
     actions: torch.Tensor,
     next_obs: torch.Tensor,
+    coef: float = 2.0,
+    cap: float = 0.1,
 ) -> torch.Tensor:
-    """2 * min(0.5 * mean_k (T(phi(s), a) - phi(s'))_k^2, 0.1), in [0, 0.2] (Kemertas et al. 2021)."""
+    """coef * min(0.5 * mean_k (T(phi(s), a) - phi(s'))_k^2, cap): in [0, 0.2] by default.
+
+    Kemertas & Aumentado-Armstrong 2021: the forward model's error as an exploration bonus.
+    """
     error = 0.5 * (transition_model(encoder(obs), actions) - encoder(next_obs)).pow(2).mean(dim=1)
-    return 2.0 * error.clamp(max=0.1)
+    return coef * error.clamp(max=cap)
 
 
 class ReplayBuffer:
@@ -421,8 +433,8 @@ def evaluate(
     returns = np.zeros(eval_envs.num_envs)
     running = np.ones(eval_envs.num_envs, dtype=bool)
     while running.any():
-        _, _, action = actor.get_action(encoder(torch.as_tensor(obs, device=device)))
-        obs, rewards, terminations, truncations, _ = eval_envs.step(action.cpu().numpy())
+        mean, _ = actor(encoder(torch.as_tensor(obs, device=device)))  # no sampling: no RNG draw
+        obs, rewards, terminations, truncations, _ = eval_envs.step(torch.tanh(mean).cpu().numpy())
         returns += rewards * running
         running &= ~(terminations | truncations)
     return returns
@@ -528,7 +540,9 @@ if __name__ == "__main__":
             transition = [
                 torch.as_tensor(x, device=device).unsqueeze(0) for x in (obs, action, next_obs)
             ]
-            bonus = intrinsic_reward(encoder, transition_model, *transition).item()
+            bonus = intrinsic_reward(
+                encoder, transition_model, *transition, args.intrinsic_coef, args.intrinsic_cap
+            ).item()
             stored_reward, episode_intrinsic = reward + bonus, episode_intrinsic + bonus
 
         # Time-limit ends are not terminal: the critic bootstraps through them (SPEC 3).

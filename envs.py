@@ -72,7 +72,6 @@ class NoisySparseCartPoleEnv(gym.Env):
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.state: np.ndarray | None = None
-        self._terminated = False
 
     def _observation(self) -> np.ndarray:
         noise = (

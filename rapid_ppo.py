@@ -203,8 +203,9 @@ class Agent(nn.Module):
         log_probs = self.actor(h).log_softmax(dim=-1)
         probs = log_probs.exp()
         if action is None:
-            uniform = torch.rand(probs.shape[0], 1, device=probs.device)
-            action = (probs.cumsum(dim=-1) < uniform).sum(dim=-1).clamp(max=probs.shape[1] - 1)
+            cdf = probs.cumsum(dim=-1)
+            uniform = torch.rand(probs.shape[0], 1, device=probs.device) * cdf[:, -1:]
+            action = (cdf < uniform).sum(dim=-1)
         log_prob = log_probs.gather(1, action[:, None]).squeeze(1)
         entropy = -(probs * log_probs).sum(dim=-1)
         return action, log_prob, entropy, self.critic(h), h
@@ -237,13 +238,19 @@ def compute_gae(
 
 @torch.no_grad()
 def evaluate(agent: Agent, eval_envs: gym.vector.VectorEnv, seed: int, device) -> np.ndarray:
-    """Return of the first episode of each eval env, actions sampled from the policy."""
+    """Return of the first episode of each eval env, actions sampled from the policy.
+
+    Sampling uses its own generator, so evaluating leaves the training run's RNG untouched.
+    """
     obs, _ = eval_envs.reset(seed=seed)
+    rng = np.random.default_rng(seed)
     returns = np.zeros(eval_envs.num_envs)
     running = np.ones(eval_envs.num_envs, dtype=bool)
     while running.any():
-        action, _, _, _, _ = agent.get_action_and_value(torch.as_tensor(obs, device=device))
-        obs, rewards, terminations, truncations, _ = eval_envs.step(action.cpu().numpy())
+        logits = agent.actor(agent.encoder(torch.as_tensor(obs, device=device)))
+        cdf = logits.softmax(dim=-1).cumsum(dim=-1).cpu().numpy()
+        action = (cdf < rng.random((len(cdf), 1)) * cdf[:, -1:]).sum(axis=1)
+        obs, rewards, terminations, truncations, _ = eval_envs.step(action)
         returns += rewards * running
         running &= ~(terminations | truncations)
     return returns

@@ -291,8 +291,8 @@ def evaluate(
     returns = np.zeros(eval_envs.num_envs)
     running = np.ones(eval_envs.num_envs, dtype=bool)
     while running.any():
-        _, _, action = actor.get_action(encoder(torch.as_tensor(obs, device=device)))
-        obs, rewards, terminations, truncations, _ = eval_envs.step(action.cpu().numpy())
+        mean, _ = actor(encoder(torch.as_tensor(obs, device=device)))  # no sampling: no RNG draw
+        obs, rewards, terminations, truncations, _ = eval_envs.step(torch.tanh(mean).cpu().numpy())
         returns += rewards * running
         running &= ~(terminations | truncations)
     return returns

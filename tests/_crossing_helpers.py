@@ -82,6 +82,15 @@ class ConstantAgent:
         zeros = torch.zeros(x.shape[0])
         return chosen, zeros, zeros, zeros[:, None], x
 
+    def encoder(self, x: torch.Tensor) -> torch.Tensor:
+        return x
+
+    def actor(self, h: torch.Tensor) -> torch.Tensor:
+        """Logits that put all the probability on `action`."""
+        logits = torch.full((h.shape[0], 7), -1e9)
+        logits[:, self.action] = 0.0
+        return logits
+
 
 def crossing_observations(num_steps: int, seed: int = 0) -> np.ndarray:
     """Observations of a random-action walk through the training layouts (resets included)."""

@@ -370,12 +370,6 @@ def test_a_failed_run_is_reported_and_the_others_finish(tmp_path, capsys):
         assert f"stdout of {job.name}" in log and f"stderr of {job.name}" in log
 
 
-@pytest.mark.xfail(
-    raises=FileNotFoundError,
-    strict=True,
-    reason="bug: run_grid's future.result() re-raises an exception of run_job (a command that "
-    "cannot start), which aborts the sweep instead of listing the run as failed",
-)
 def test_a_run_that_cannot_start_is_reported_and_the_others_finish(tmp_path, capsys):
     broken = fake_job(tmp_path, "broken")
     broken = Job(**{**vars(broken), "command": (str(tmp_path / "no-such-python"), "-c", "")})

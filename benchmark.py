@@ -382,10 +382,23 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
     plt.close(fig)
 
 
-def write_report(experiment: str, root: str = "bench_runs", out_dir: str = "results") -> Path:
-    runs = load_runs(experiment, root)
+def write_report(
+    experiment: str,
+    root: str = "bench_runs",
+    out_dir: str = "results",
+    total_timesteps: Optional[int] = None,
+) -> Path:
+    """Writes results/<experiment>.md and .png from the runs of one run length.
+
+    total_timesteps=None takes the runs at the scripts' default length; N takes a
+    `--total-timesteps N` sweep (run names ending in `__stepsN`), so lengths never mix.
+    """
+    runs = [r for r in load_runs(experiment, root) if r["steps"] == total_timesteps]
     if not runs:
-        raise SystemExit(f"error: no finished runs (summary.json) under {Path(root) / experiment}")
+        raise SystemExit(
+            f"error: no finished runs (summary.json) under {Path(root) / experiment}"
+            + ("" if total_timesteps is None else f" with __steps{total_timesteps}")
+        )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
     plot_curves(experiment, runs, out_png)
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
@@ -447,6 +460,8 @@ class Report:
     """where the run folders are"""
     out_dir: str = "results"
     """where results/<experiment>.md and .png go"""
+    total_timesteps: Optional[int] = None
+    """report the `run --total-timesteps N` sweep instead of the full-length runs"""
 
 
 @dataclass
@@ -539,7 +554,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         {"run": Run, "report": Report, "speed": Speed}, args=argv
     )
     if isinstance(cmd, Report):
-        write_report(cmd.experiment, cmd.root, cmd.out_dir)
+        write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
     if isinstance(cmd, Speed):
         measure_speed(cmd)

@@ -600,3 +600,25 @@ def test_report_without_runs_exits_with_an_error(experiment, tmp_path):
         )
     assert "no finished runs" in str(exit_info.value.code)
     assert not (tmp_path / "results").exists()
+
+
+def test_report_never_mixes_run_lengths(tmp_path):
+    """The default report takes the full-length runs; --total-timesteps N takes the __stepsN ones."""
+    for name, value, steps in (
+        ("sac__noise0.0__seed1", 111.0, 50000),
+        ("sac__noise0.0__seed1__steps300", 7.0, 300),
+    ):
+        folder = tmp_path / "bench" / "randomized-cartpole" / name
+        folder.mkdir(parents=True)
+        summary = {
+            "metrics": {"final_eval_return": value},
+            "sps": 1.0,
+            "args": {"total_timesteps": steps},
+        }
+        (folder / "summary.json").write_text(json.dumps(summary))
+    for steps, shown, hidden in ((None, "111.0", "7.0 ("), (300, "7.0", "111.0")):
+        out = benchmark.write_report(
+            "randomized-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"), steps
+        )
+        text = out.read_text()
+        assert shown in text and hidden not in text

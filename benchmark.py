@@ -10,6 +10,7 @@ Usage:
     python benchmark.py run --experiment randomized-cartpole --seeds 2 --workers 2
     python benchmark.py run --experiment crossing --seeds 5 --workers 8 --dry-run
     python benchmark.py report --experiment randomized-cartpole
+    python benchmark.py speed          # steps/s of every script on a short run -> results/speed.md
 
 `run` starts each script invocation of the grid on a pool of worker processes (one torch
 thread each), writes each run's output to `<root>/<experiment>/logs/<run>.log`, skips runs
@@ -504,43 +505,41 @@ def random_action_sps(steps: int, seed: int = 0) -> float:
 
 def measure_speed(cmd: Speed) -> Path:
     """Runs each script once (one thread, one after another) and writes results/speed.md."""
-    lines = ["| script | steps | steps/s | ratio to baseline |", "|---|---|---|---|"]
+    lines = [
+        "| script | steps | steps/s, whole run | steps/s, evaluation excluded | time per step vs first |",
+        "|---|---|---|---|---|",
+    ]
+    ppo_train_sps = None
     for family, scripts in SPEED_SCRIPTS.items():
         steps = cmd.cartpole_steps if family == "cartpole" else cmd.crossing_steps
         baseline = None
         for script in scripts:
             name = f"{Path(script).stem}__steps{steps}"
-            command = [
-                sys.executable,
-                os.path.relpath(PROJECT_DIR / script),
-                "--total-timesteps",
-                str(steps),
-            ]
-            command += ["--run-dir", cmd.root, "--run-name", name]
+            command = [sys.executable, os.path.relpath(PROJECT_DIR / script)]
+            command += ["--total-timesteps", str(steps), "--run-dir", cmd.root, "--run-name", name]
             if family == "crossing":
                 command += ["--eval-frequency", str(steps)]
             if script == "deeps_ppo_crossing.py":
                 command += ["--aggregation-start", str(steps // 2)]
-            job = Job(
-                name,
-                script,
-                None,
-                1,
-                tuple(command),
-                Path(cmd.root) / name,
-                Path(cmd.root) / "logs" / f"{name}.log",
-            )
+            log_path = Path(cmd.root) / "logs" / f"{name}.log"
+            job = Job(name, script, None, 1, tuple(command), Path(cmd.root) / name, log_path)
             if run_job(job, ".") != 0:
                 raise SystemExit(f"error: {script} failed; log: {job.log_path}")
-            sps = json.loads((job.run_path / "summary.json").read_text())["sps"]
-            baseline = baseline or sps
+            summary = json.loads((job.run_path / "summary.json").read_text())
+            sps, train_sps = summary["sps"], summary["train_sps"]
+            baseline = baseline or train_sps
+            if family == "crossing":
+                ppo_train_sps = ppo_train_sps or train_sps
             lines.append(
-                f"| `{script}` | {steps} | {sps:.1f} | {baseline / sps:.2f}x time per step |"
+                f"| `{script}` | {steps} | {sps:.1f} | {train_sps:.1f} | {baseline / train_sps:.2f}x |"
             )
             print(lines[-1])
     floor = random_action_sps(cmd.crossing_steps)
     lines.append(
-        f"| random actions, crossing env (the floor) | {cmd.crossing_steps} | {floor:.0f} | |"
+        f"| random actions, crossing env (the floor) | {cmd.crossing_steps} | | {floor:.0f} | |"
+    )
+    lines.append(
+        f"\nPPO with evaluation excluded runs at {ppo_train_sps / floor:.2f} of the floor."
     )
     out = Path(cmd.out_dir) / "speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)

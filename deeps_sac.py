@@ -529,7 +529,7 @@ if __name__ == "__main__":
     optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, decoder_optimizer]
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
-    start_time = time.time()
+    start_time, eval_time = time.time(), 0.0
     num_updates, eval_count, last_eval, eval_history, episode_intrinsic = (
         0,
         0,
@@ -675,6 +675,7 @@ if __name__ == "__main__":
                     )
 
         if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
+            eval_start = time.time()
             eval_returns = evaluate(
                 encoder,
                 actor,
@@ -683,6 +684,7 @@ if __name__ == "__main__":
                 device,
             )
             eval_count += 1
+            eval_time += time.time() - eval_start
             last_eval = float(eval_returns.mean())
             eval_history.append([global_step, last_eval])
             writer.add_scalar("eval/episodic_return", last_eval, global_step)
@@ -722,6 +724,8 @@ if __name__ == "__main__":
         "eval_curve": eval_history,
         "wall_time": wall_time,
         "sps": args.total_timesteps / wall_time,
+        "eval_time": eval_time,
+        "train_sps": args.total_timesteps / (wall_time - eval_time),
     }
     with open(os.path.join(run_path, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

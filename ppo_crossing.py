@@ -293,7 +293,7 @@ if __name__ == "__main__":
     global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
     train_returns: deque[float] = deque(maxlen=args.train_return_window)
     eval_history, train_history, logged = [], [], {}
-    start_time = time.time()
+    start_time, eval_time = time.time(), 0.0
     progress = tqdm(
         total=num_iterations * batch_size,
         disable=None if args.progress_bar else True,
@@ -412,7 +412,9 @@ if __name__ == "__main__":
             writer.add_scalar("charts/train_return", np.mean(train_returns), global_step)
 
         if global_step >= next_eval or iteration == num_iterations:
+            eval_start = time.time()
             test_returns = evaluate(agent, eval_envs, args.seed + 100_000 + global_step, device)
+            eval_time += time.time() - eval_start
             while next_eval <= global_step:
                 next_eval += args.eval_frequency
             last_test = float(test_returns.mean())
@@ -446,6 +448,8 @@ if __name__ == "__main__":
         "train_curve": train_history,
         "wall_time": wall_time,
         "sps": global_step / wall_time,
+        "eval_time": eval_time,
+        "train_sps": global_step / (wall_time - eval_time),
     }
     with open(os.path.join(run_path, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

@@ -622,3 +622,35 @@ def test_report_never_mixes_run_lengths(tmp_path):
         )
         text = out.read_text()
         assert shown in text and hidden not in text
+
+
+def test_random_action_floor_is_positive():
+    assert benchmark.random_action_sps(200) > 0
+
+
+def test_speed_table_reports_every_script_and_the_floor(tmp_path, monkeypatch):
+    """measure_speed runs each script once and tabulates ratios to the first of its family."""
+    commands = []
+
+    def fake_run_job(job, cwd):
+        commands.append(job.command)
+        job.run_path.mkdir(parents=True)
+        rate = 100.0 if "sac_continuous" in job.name or "ppo_crossing" in job.name else 50.0
+        summary = {"sps": rate / 2, "train_sps": rate}
+        (job.run_path / "summary.json").write_text(json.dumps(summary))
+        return 0
+
+    monkeypatch.setattr(benchmark, "run_job", fake_run_job)
+    monkeypatch.setattr(benchmark, "random_action_sps", lambda steps: 400.0)
+    cmd = benchmark.Speed(
+        cartpole_steps=20, crossing_steps=40, root=str(tmp_path / "r"), out_dir=str(tmp_path / "o")
+    )
+    text = benchmark.measure_speed(cmd).read_text()
+    scripts = [s for family in benchmark.SPEED_SCRIPTS.values() for s in family]
+    assert [c[1].split("/")[-1] for c in commands] == scripts
+    assert all("--total-timesteps" in c for c in commands)
+    deeps_crossing = commands[scripts.index("deeps_ppo_crossing.py")]
+    assert deeps_crossing[deeps_crossing.index("--aggregation-start") + 1] == "20"
+    assert "| `dbc_sac.py` | 20 | 25.0 | 50.0 | 2.00x |" in text
+    assert "| `ppo_crossing.py` | 40 | 50.0 | 100.0 | 1.00x |" in text
+    assert "0.25 of the floor" in text

@@ -376,7 +376,8 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
             ax.set_ylim(0, 205)
         else:
             ax.set_ylim(0, 1)
-    axes[0][0].legend(fontsize=8)
+    if axes[0][0].get_legend_handles_labels()[0]:
+        axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=120)

@@ -376,6 +376,7 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
             ax.set_ylim(0, 205)
         else:
             ax.set_ylim(0, 1)
+            ax.axvline(1_000_000, color="gray", linestyle=":", linewidth=1)  # DeePS's switch
     if axes[0][0].get_legend_handles_labels()[0]:
         axes[0][0].legend(fontsize=8)
     fig.tight_layout()

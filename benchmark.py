@@ -255,6 +255,22 @@ def read_curve(run_path: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([e.step for e in events]), np.array([e.value for e in events])
 
 
+SUMMARY_CURVES = {
+    "eval/episodic_return": "eval_curve",
+    "eval/test_return": "eval_curve",
+    "charts/train_return": "train_curve",
+}
+
+
+def run_curve(run: dict, tag: str) -> tuple[np.ndarray, np.ndarray]:
+    """A run's curve from its event file, or from summary.json (coarser) where none is left."""
+    steps, values = read_curve(run["path"], tag)
+    if not len(steps) and run["summary"].get(SUMMARY_CURVES.get(tag)):
+        points = np.array(run["summary"][SUMMARY_CURVES[tag]], dtype=float)
+        steps, values = points[:, 0], points[:, 1]
+    return steps, values
+
+
 def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
     """(column label, summary metric, TensorBoard tag) of the experiment's table."""
     if experiment == "crossing":
@@ -348,9 +364,7 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, (title, noise, tag) in zip(axes[0], panels):
         for m in METHODS[experiment]:
-            curves = [
-                read_curve(r["path"], tag) for r in runs if r["method"] == m and r["noise"] == noise
-            ]
+            curves = [run_curve(r, tag) for r in runs if r["method"] == m and r["noise"] == noise]
             curves = [c for c in curves if len(c[0])]
             if not curves:
                 continue

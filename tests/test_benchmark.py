@@ -654,3 +654,14 @@ def test_speed_table_reports_every_script_and_the_floor(tmp_path, monkeypatch):
     assert "| `dbc_sac.py` | 20 | 25.0 | 50.0 | 2.00x |" in text
     assert "| `ppo_crossing.py` | 40 | 50.0 | 100.0 | 1.00x |" in text
     assert "0.25 of the floor" in text
+
+
+def test_curves_fall_back_to_the_summary_without_event_files(tmp_path):
+    summary = {"eval_curve": [[100, 1.0], [200, 3.0]], "train_curve": [[100, 0.5]]}
+    run = {"path": tmp_path, "summary": summary}
+    steps, values = benchmark.run_curve(run, "eval/test_return")
+    np.testing.assert_array_equal(steps, [100, 200])
+    np.testing.assert_array_equal(values, [1.0, 3.0])
+    steps, values = benchmark.run_curve(run, "charts/train_return")
+    np.testing.assert_array_equal(values, [0.5])
+    assert len(benchmark.run_curve({"path": tmp_path, "summary": {}}, "eval/test_return")[0]) == 0

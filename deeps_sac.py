@@ -299,11 +299,8 @@ class TransitionModel(nn.Module):
 
 
 class Projection(nn.Module):
-    """psi(h) = tanh(LayerNorm(Linear(h))): the bounded metric space of DeePS, [-1, 1]^32.
-
-    The paper replaces the latent ball with this projection; the LayerNorm (SPEC 5, Decision)
-    keeps tanh from saturating when the critic sets the encoder's scale.
-    """
+    """psi(h) = tanh(LayerNorm(Linear(h))) in [-1, 1]^32, the paper's bounded metric space (in
+    place of the ball); the LayerNorm (SPEC 5, Decision) keeps tanh from saturating."""
 
     def __init__(self, feature_dim: int, projection_dim: int = 32):
         super().__init__()
@@ -517,11 +514,8 @@ if __name__ == "__main__":
     transition_model = TransitionModel(
         args.feature_dim, action_dim, args.transition_hidden_dim, max_norm
     ).to(device)
-    uses_projection = args.latent_constraint == "projection"
-    projection = (
-        Projection(args.feature_dim, args.projection_dim) if uses_projection else nn.Identity()
-    )
-    projection = projection.to(device)
+    projection = Projection(args.feature_dim, args.projection_dim).to(device)
+    projection = projection if args.latent_constraint == "projection" else nn.Identity()
     encoder_optimizer = optim.Adam(
         [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr
     )

@@ -514,11 +514,11 @@ if __name__ == "__main__":
     transition_model = TransitionModel(
         args.feature_dim, action_dim, args.transition_hidden_dim, max_norm
     ).to(device)
-    use_projection = args.latent_constraint == "projection"
     projection = (
-        Projection(args.feature_dim, args.projection_dim) if use_projection else nn.Identity()
+        Projection(args.feature_dim, args.projection_dim).to(device)
+        if args.latent_constraint == "projection"
+        else nn.Identity()
     )
-    projection = projection.to(device)
     encoder_optimizer = optim.Adam(
         [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr
     )

@@ -349,8 +349,10 @@ def format_iqm(experiment: str, runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
-    """Mean evaluation curve per method with a 95% Student-t confidence band, one panel per setting."""
+def plot_curves(experiment: str, runs: list[dict], out_png: Path):
+    """Mean evaluation curve per method with a 95% Student-t confidence band, one panel per
+    setting. Each method keeps one color in every panel, and one legend lists them all.
+    Returns the (closed) figure, for inspection."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -362,6 +364,9 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
     if not noises:
         panels = [(label, None, tag) for label, _, tag in metric_columns(experiment)]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    # the color follows the method's row in METHODS, not its order within a panel
+    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS[experiment])}
+    legend: dict[str, object] = {}
     for ax, (title, noise, tag) in zip(axes[0], panels):
         for m in METHODS[experiment]:
             curves = [run_curve(r, tag) for r in runs if r["method"] == m and r["noise"] == noise]
@@ -373,14 +378,15 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
                 steps = np.intersect1d(steps, s)
             values = np.stack([np.interp(steps, s, v) for s, v in curves])
             mean = values.mean(axis=0)
-            ax.plot(steps, mean, label=METHODS[experiment][m][0])
+            (line,) = ax.plot(steps, mean, color=colors[m], label=METHODS[experiment][m][0])
+            legend.setdefault(m, line)
             if len(values) > 1:
                 half = (
                     stats.t.ppf(0.975, len(values) - 1)
                     * values.std(axis=0, ddof=1)
                     / np.sqrt(len(values))
                 )
-                ax.fill_between(steps, mean - half, mean + half, alpha=0.2)
+                ax.fill_between(steps, mean - half, mean + half, color=colors[m], alpha=0.2)
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.set_ylabel(
@@ -391,12 +397,14 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path) -> None:
         else:
             ax.set_ylim(0, 1)
             ax.axvline(1_000_000, color="gray", linestyle=":", linewidth=1)  # DeePS's switch
-    if axes[0][0].get_legend_handles_labels()[0]:
-        axes[0][0].legend(fontsize=8)
+    handles = [legend[m] for m in METHODS[experiment] if m in legend]  # in the paper's order
+    if handles:
+        axes[0][0].legend(handles, [h.get_label() for h in handles], fontsize=8)
     fig.tight_layout()
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=120)
     plt.close(fig)
+    return fig
 
 
 def write_report(

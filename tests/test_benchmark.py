@@ -590,6 +590,28 @@ def test_report_plot(sweep):
     assert colored.any(axis=0).sum() > width / 2
 
 
+def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):
+    """A sparse grid where each panel holds different methods (SAC and DBC at sigma = 0, DeePS
+    alone at 0.1): a method must not take another's color because it is first in its panel."""
+    pytest.importorskip("matplotlib")
+    settings = [("sac", 0.0), ("dbc", 0.0), ("deeps", 0.1), ("dbc", 1.0), ("sac", 1.0)]
+    runs = [{"method": m, "noise": n, "seed": 1} for m, n in settings]
+    steps = np.array([2000, 4000])
+    monkeypatch.setattr(benchmark, "run_curve", lambda run, tag: (steps, np.array([1.0, 2.0])))
+    fig = benchmark.plot_curves("sparse-cartpole", runs, tmp_path / "curves.png")
+    colors: dict[str, set[str]] = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            if line.get_label() in {"SAC", "DBC", "DeePS"}:
+                colors.setdefault(line.get_label(), set()).add(line.get_color())
+    assert sorted(colors) == ["DBC", "DeePS", "SAC"]
+    assert all(len(c) == 1 for c in colors.values())  # one color per method in every panel
+    assert len(set().union(*colors.values())) == 3  # and different methods differ
+    legend = fig.axes[0].get_legend()
+    assert [t.get_text() for t in legend.get_texts()] == ["SAC", "DBC", "DeePS"]
+    assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
+
+
 @pytest.mark.parametrize("experiment", list(GRIDS))
 def test_report_without_runs_exits_with_an_error(experiment, tmp_path):
     (tmp_path / "bench" / experiment / "logs").mkdir(parents=True)

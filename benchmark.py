@@ -407,6 +407,20 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     return fig
 
 
+def format_code_versions(runs: list[dict]) -> str:
+    """Which commits produced the runs (summary.json's code_version), so that a table that mixes
+    code versions says so."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        version = r["summary"].get("code_version") or "not recorded"
+        counts[version] = counts.get(version, 0) + 1
+    listed = ", ".join(
+        f"{v if v == 'not recorded' else f'`{v}`'} ({n} run{'s' * (n > 1)})"
+        for v, n in sorted(counts.items(), key=lambda item: (-item[1], item[0]))
+    )
+    return f"Code versions (git commit of each run): {listed}."
+
+
 def write_report(
     experiment: str,
     root: str = "bench_runs",
@@ -443,6 +457,7 @@ def write_report(
             "Interquartile mean over all runs (stratified bootstrap over settings, 2000 resamples):",
             format_iqm(experiment, runs),
             f"Paper's reported result: {PAPER_RESULTS[experiment]}",
+            format_code_versions(runs),
             f"![curves]({out_png.name})",
         ]
     )

@@ -470,6 +470,7 @@ if __name__ == "__main__":
         sys.exit("error: " + "; ".join(errors))
     run_name, run_path = make_run_dir(args)
     writer = SummaryWriter(run_path)
+    code_version = envs.code_version()  # the commit that runs, kept in summary.json
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
@@ -711,6 +712,7 @@ if __name__ == "__main__":
         )
     summary = {
         "args": asdict(args),
+        "code_version": code_version,
         "metrics": {
             "final_eval_return": last_eval,
             "final_eval_return_std": float(eval_returns.std()),

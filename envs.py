@@ -11,6 +11,8 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
 from collections.abc import Sequence
 
 import gymnasium as gym
@@ -225,3 +227,25 @@ def layout_fingerprint(env: gym.Env) -> bytes:
         + bytes(int(v) for v in base.agent_pos)
         + bytes([int(base.agent_dir)])
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Provenance of a run
+# ---------------------------------------------------------------------------------------------
+
+
+def code_version() -> str | None:
+    """The git commit of this folder, with "-dirty" if tracked files differ from it, or None
+    outside a git checkout. Each script stores it in summary.json, so a published number can
+    be traced to the code that produced it."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit, changes = (
+            subprocess.run(
+                ["git", "-C", here, *cmd], capture_output=True, text=True, check=True
+            ).stdout.strip()
+            for cmd in (["rev-parse", "--short=12", "HEAD"], ["status", "--porcelain", "-uno"])
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return commit + ("-dirty" if changes else "")

@@ -258,6 +258,7 @@ if __name__ == "__main__":
     )
     run_path = os.path.join(args.run_dir, run_name)
     writer = SummaryWriter(run_path)
+    code_version = envs.code_version()  # the commit that runs, kept in summary.json
     writer.add_text(
         "hyperparameters",
         "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
@@ -438,6 +439,7 @@ if __name__ == "__main__":
         torch.save({"agent": agent.state_dict()}, os.path.join(run_path, "model.pt"))
     summary = {
         "args": asdict(args),
+        "code_version": code_version,
         "metrics": {
             "final_train_return": float(np.mean(train_returns)) if train_returns else float("nan"),
             "final_test_return": last_test,

@@ -565,6 +565,22 @@ def test_report_table(sweep):
     assert "![curves](randomized-cartpole.png)" in text
 
 
+def test_report_lists_code_versions(sweep):
+    text = sweep["md"].read_text()
+    version = sweep["sac"][0]["code_version"]
+    assert all(s["code_version"] == version for s in sweep["sac"])
+    # the two SAC runs and the DBC run copied from one of them share the version
+    shown = "not recorded" if version is None else f"`{version}`"
+    assert f"Code versions (git commit of each run): {shown} (3 runs)." in text
+
+
+def test_code_versions_are_counted_most_common_first():
+    runs = [{"summary": {"code_version": v}} for v in ("b", "a", "b", None)] + [{"summary": {}}]
+    assert benchmark.format_code_versions(runs) == (
+        "Code versions (git commit of each run): `b` (2 runs), not recorded (2 runs), `a` (1 run)."
+    )
+
+
 def test_report_iqm(sweep):
     text = sweep["md"].read_text()
     iqm_section = text[text.index("Interquartile mean") :]

@@ -506,3 +506,35 @@ def test_crossing_observation_is_flat_raw_image():
         assert obs.dtype == np.float32
         np.testing.assert_array_equal(obs, image.reshape(-1).astype(np.float32))
         assert env.observation_space.contains(obs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Provenance
+# ---------------------------------------------------------------------------------------------
+
+
+def test_code_version_names_the_commit_and_marks_changes(tmp_path, monkeypatch):
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    try:
+        subprocess.run([*git, "init", "-q"], check=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("git is not available")
+    (tmp_path / "envs.py").write_text(Path(envs.__file__).read_text())
+    monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))  # read that folder
+    assert envs.code_version() is None  # a repository without a commit
+    subprocess.run([*git, "add", "envs.py"], check=True)
+    subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
+    head = subprocess.run(
+        [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert envs.code_version() == head and len(head) == 12
+    (tmp_path / "untracked.txt").write_text("not part of the code")
+    assert envs.code_version() == head  # untracked files do not count
+    (tmp_path / "envs.py").write_text((tmp_path / "envs.py").read_text() + "\n# edited\n")
+    assert envs.code_version() == head + "-dirty"
+
+
+def test_code_version_outside_git_is_none(tmp_path, monkeypatch):
+    monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))
+    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))  # no repository above
+    assert envs.code_version() is None

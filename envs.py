@@ -235,16 +235,19 @@ def layout_fingerprint(env: gym.Env) -> bytes:
 
 
 def code_version() -> str | None:
-    """The git commit of this folder, with "-dirty" if tracked files differ from it, or None
-    outside a git checkout. Each script stores it in summary.json, so a published number can
-    be traced to the code that produced it."""
+    """The git commit of this folder, with "-dirty" if a tracked Python file differs from it
+    (documentation edits do not count), or None outside a git checkout. Each script stores it
+    in summary.json, so a published number can be traced to the code that produced it."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
         commit, changes = (
             subprocess.run(
                 ["git", "-C", here, *cmd], capture_output=True, text=True, check=True
             ).stdout.strip()
-            for cmd in (["rev-parse", "--short=12", "HEAD"], ["status", "--porcelain", "-uno"])
+            for cmd in (
+                ["rev-parse", "--short=12", "HEAD"],
+                ["status", "--porcelain", "-uno", "--", "*.py"],
+            )
         )
     except (OSError, subprocess.CalledProcessError):
         return None

@@ -515,22 +515,29 @@ def test_crossing_observation_is_flat_raw_image():
 
 def test_code_version_names_the_commit_and_marks_changes(tmp_path, monkeypatch):
     git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+
+    def commit(path: str, text: str) -> str:
+        (tmp_path / path).write_text(text)
+        subprocess.run([*git, "add", path], check=True)
+        subprocess.run([*git, "commit", "-q", "-m", path], check=True)
+        return subprocess.run(
+            [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
     try:
         subprocess.run([*git, "init", "-q"], check=True)
     except (OSError, subprocess.CalledProcessError):
         pytest.skip("git is not available")
-    (tmp_path / "envs.py").write_text(Path(envs.__file__).read_text())
     monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))  # read that folder
     assert envs.code_version() is None  # a repository without a commit
-    subprocess.run([*git, "add", "envs.py"], check=True)
-    subprocess.run([*git, "commit", "-q", "-m", "x"], check=True)
-    head = subprocess.run(
-        [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
-    ).stdout.strip()
+    head = commit("envs.py", "X = 1\n")
     assert envs.code_version() == head and len(head) == 12
-    (tmp_path / "untracked.txt").write_text("not part of the code")
+    (tmp_path / "untracked.py").write_text("not part of the commit")
     assert envs.code_version() == head  # untracked files do not count
-    (tmp_path / "envs.py").write_text((tmp_path / "envs.py").read_text() + "\n# edited\n")
+    head = commit("README.md", "docs")
+    (tmp_path / "README.md").write_text("edited docs")
+    assert envs.code_version() == head  # nor do documentation edits
+    (tmp_path / "envs.py").write_text("X = 2\n")
     assert envs.code_version() == head + "-dirty"
 
 

@@ -27,6 +27,7 @@ import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -410,10 +411,7 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
-    counts: dict[str, int] = {}
-    for r in runs:
-        version = r["summary"].get("code_version") or "not recorded"
-        counts[version] = counts.get(version, 0) + 1
+    counts = Counter(r["summary"].get("code_version") or "not recorded" for r in runs)
     listed = ", ".join(
         f"{v if v == 'not recorded' else f'`{v}`'} ({n} run{'s' * (n > 1)})"
         for v, n in sorted(counts.items(), key=lambda item: (-item[1], item[0]))

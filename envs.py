@@ -239,16 +239,15 @@ def code_version() -> str | None:
     (documentation edits do not count), or None outside a git checkout. Each script stores it
     in summary.json, so a published number can be traced to the code that produced it."""
     here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*cmd: str) -> str:
+        return subprocess.run(
+            ["git", "-C", here, *cmd], capture_output=True, text=True, check=True
+        ).stdout.strip()
+
     try:
-        commit, changes = (
-            subprocess.run(
-                ["git", "-C", here, *cmd], capture_output=True, text=True, check=True
-            ).stdout.strip()
-            for cmd in (
-                ["rev-parse", "--short=12", "HEAD"],
-                ["status", "--porcelain", "-uno", "--", "*.py"],
-            )
-        )
+        commit = git("rev-parse", "--short=12", "HEAD")
+        changes = git("status", "--porcelain", "-uno", "--", "*.py")
     except (OSError, subprocess.CalledProcessError):
         return None
     return commit + ("-dirty" if changes else "")

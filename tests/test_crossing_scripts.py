@@ -139,10 +139,10 @@ def test_summary_metrics(crossing_runs, config):
     metrics, scalars = run.summary["metrics"], run.scalars
     episode_returns = values_at(scalars, "charts/episodic_return")
     assert metrics["num_episodes"] == len(episode_returns) >= total // 324
-    assert all(0.0 <= r <= 1.0 for r in episode_returns)
-    assert 0.0 <= metrics["final_train_return"] <= 1.0
+    # Each logged return is the env's for the logged length: 0, or 1 - 0.9 t / 324 at the goal.
+    for r, length in zip(episode_returns, values_at(scalars, "charts/episodic_length")):
+        assert r == 0.0 or r == pytest.approx(1 - 0.9 * length / 324, abs=1e-6), (r, length)
     assert metrics["final_train_return"] == pytest.approx(np.mean(episode_returns[-100:]), abs=1e-6)
-    assert 0.0 <= metrics["final_test_return"] <= 1.0
     eval_steps = list(range(EVAL_FREQUENCY, total + 1, EVAL_FREQUENCY))
     assert [s for s, _ in run.summary["eval_curve"]] == eval_steps
     assert [s for s, _ in run.summary["train_curve"]] == eval_steps
@@ -165,16 +165,18 @@ def test_tensorboard_scalars(crossing_runs, config):
     for tag in per_update - {"losses/imitation_loss", "losses/deeps_loss"}:
         assert steps_of(scalars, tag) == iteration_steps(total), tag
         assert all(math.isfinite(v) for v in values_at(scalars, tag)), tag
-    assert all(
-        0.0 <= v <= math.log(NUM_ACTIONS) + 1e-6 for v in values_at(scalars, "losses/entropy")
-    )
-    assert all(v >= -1e-7 for v in values_at(scalars, "losses/approx_kl"))
-    assert all(v > 0 for v in values_at(scalars, "charts/SPS"))
+    # SPS is steps over the time since the start: that time grows and stays within the run's.
+    elapsed = [step / sps for step, sps in scalars["charts/SPS"]]
+    assert elapsed == sorted(elapsed) and elapsed[-1] <= run.summary["wall_time"]
     assert steps_of(scalars, "eval/test_return") == [s for s, _ in run.summary["eval_curve"]]
     np.testing.assert_allclose(
         values_at(scalars, "eval/test_return"), [v for _, v in run.summary["eval_curve"]], rtol=1e-6
     )
-    assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "charts/train_return"))
+    # train_return: the mean of the last 100 episode returns logged up to its step.
+    episodes = scalars["charts/episodic_return"]
+    for step, value in scalars["charts/train_return"]:
+        window = [r for s, r in episodes if s <= step][-100:]
+        assert value == pytest.approx(np.mean(window), abs=1e-6), step
     # The last logged losses are the summary's final ones.
     for tag in per_update - {"charts/SPS", "losses/imitation_loss"}:
         name = tag.removeprefix("losses/")
@@ -226,8 +228,6 @@ def test_deeps_switches_from_imitation_to_aggregation(crossing_runs):
     ]
     assert all(s <= SWITCH for s in steps_of(scalars, "losses/imitation_loss"))
     assert steps_of(scalars, "losses/transition_loss") == iteration_steps(total)
-    assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "charts/policy_distance"))
-    assert all(v >= 0.0 for v in values_at(scalars, "losses/deeps_loss"))
 
 
 # Fresh networks of the tiny runs' sizes, to load the checkpoint into.

@@ -138,7 +138,8 @@ def test_evaluate_counts_the_first_episode_of_each_env(module):
 
 
 def test_evaluate_on_the_test_layouts():
-    """One return per eval env, in [0, 1]; the eval envs show only their test layout."""
+    """One return per eval env, of its first episode: 0, or 1 - 0.9 t / 12 for the goal reached
+    at step t of the 12-step limit; the eval envs show only their test layout."""
     layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(2)]
     eval_envs = ppo_crossing.make_vector_env(layouts)
     for env in eval_envs.envs:
@@ -147,7 +148,8 @@ def test_evaluate_on_the_test_layouts():
     agent = ppo_crossing.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS)
     returns = ppo_crossing.evaluate(agent, eval_envs, seed=5, device="cpu")
     assert returns.shape == (6,)
-    assert np.all((returns >= 0.0) & (returns <= 1.0))
+    possible = [0.0, *(1 - 0.9 * t / 12 for t in range(1, 13))]
+    assert all(np.isclose(possible, r).any() for r in returns), returns
     assert [env.env.layout for env in eval_envs.envs] == [k for (k,) in layouts]
     _, infos = eval_envs.reset(seed=9)
     assert list(infos["layout"]) == [k for (k,) in layouts]
@@ -440,8 +442,9 @@ def test_observation_ids_are_stable_and_distinct(module):
 
 @by_name(RANKING_MODULES)
 def test_insert_time_into_a_full_buffer(module):
-    """Prints the time of one insert (a 324-step episode) into a full 10,000-row buffer of real
-    crossing observations; only checks that the buffer stays full."""
+    """One insert (a 324-step episode) into a full 10,000-row buffer of real crossing
+    observations stays vectorized (SPEC 7): its median time (about 0.7 ms here) is below 5 ms,
+    what a bare Python loop over the 10,000 rows' counts already costs on the same machine."""
     obs = crossing_observations(3000, seed=4)
     rng = np.random.default_rng(5)
     buf = module.RankingBuffer(10_000, envs.CROSSING_OBS_DIM, COEFS)
@@ -459,6 +462,7 @@ def test_insert_time_into_a_full_buffer(module):
         buf.insert(rows, actions, float(rng.uniform()))
         times.append(time.perf_counter() - start)
     assert len(buf) == 10_000
+    assert np.median(times) < 5e-3, times
     print(
         f"\n{module.__name__}.RankingBuffer.insert into a full 10,000-row buffer: "
         f"median {1e3 * np.median(times):.2f} ms, max {1e3 * max(times):.2f} ms"
@@ -618,7 +622,7 @@ def test_projection_is_tanh_of_layer_norm():
     assert [type(m).__name__ for m in projection.net] == ["Linear", "LayerNorm", "Tanh"]
     h = 50 * torch.randn(20, 64)
     z = projection(h)
-    assert z.shape == (20, 32) and torch.all(z.abs() < 1)
+    assert z.shape == (20, 32)
     linear, norm, _ = projection.net
     torch.testing.assert_close(
         z, torch.tanh(F.layer_norm(linear(h), (32,), norm.weight, norm.bias))

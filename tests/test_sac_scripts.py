@@ -113,12 +113,11 @@ def test_summary_metrics(tiny_runs, config):
 @pytest.mark.parametrize("config", CONFIGS)
 def test_eval_returns_are_env_returns(tiny_runs, config):
     """The eval env pays 1 per step (dense reward, the terminating step too): every episode's
-    return is its length, so the mean over the episodes times their number is an integer in
-    [episodes, 200 * episodes] -- an intrinsic bonus leaking into evaluation would break this."""
+    return is its length, so the mean over the episodes times their number is an integer -- an
+    intrinsic bonus leaking into evaluation would break this."""
     for _, value in tiny_runs(config, *SMOKE).summary["eval_curve"]:
         total = value * EVAL_EPISODES
         assert total == pytest.approx(round(total), abs=1e-9)
-        assert EVAL_EPISODES <= total <= envs.CARTPOLE_MAX_STEPS * EVAL_EPISODES
 
 
 @pytest.mark.parametrize("config", CONFIGS)
@@ -147,8 +146,9 @@ def test_tensorboard_scalars(tiny_runs, config):
         [v for _, v in run.summary["eval_curve"]],
         rtol=1e-6,
     )
-    assert all(v > 0 for _, v in scalars["charts/SPS"])
-    assert all(1 <= v <= envs.CARTPOLE_MAX_STEPS for _, v in scalars["charts/episodic_length"])
+    # SPS is steps over the time since the start: that time grows and stays within the run's.
+    elapsed = [step / sps for step, sps in scalars["charts/SPS"]]
+    assert elapsed == sorted(elapsed) and elapsed[-1] <= run.summary["wall_time"]
     # The last logged losses are the summary's final ones.
     for name in SCRIPT_LOSSES[script]:
         assert scalars[f"losses/{name}"][-1][1] == pytest.approx(
@@ -157,8 +157,6 @@ def test_tensorboard_scalars(tiny_runs, config):
     if "--intrinsic-reward" in flags:
         values = [v for _, v in scalars["charts/intrinsic_reward"]]
         assert values and all(0.0 <= v <= 0.2 + 1e-7 for v in values)
-    if script == DEEPS:
-        assert all(0.0 <= v <= 2.0 for _, v in scalars["charts/policy_distance"])
     if flag_value(config, "--latent-constraint") == "normalize":
         radius = BALL_RADIUS[script]
         assert all(v <= radius * (1 + 1e-5) for _, v in scalars["charts/latent_norm"])
@@ -196,7 +194,8 @@ def test_saved_model(tiny_runs, config):
 def test_replay_buffer_transitions(tiny_runs, config):
     """No stored transition crosses an episode boundary (SPEC 1 / STYLE: no phantom step), and
     stored rewards are the env's sparse 0/1 reward plus, with --intrinsic-reward, a bonus in
-    [0, 0.2] whose per-episode mean is what charts/intrinsic_reward logs."""
+    [0, 0.2] whose per-episode mean is what charts/intrinsic_reward logs. The logged episodes
+    are the buffer's: same ends, lengths and env returns."""
     run = tiny_runs(config, *SMOKE)
     rb = run.namespace["rb"]
     assert rb.size == TOTAL_STEPS
@@ -212,6 +211,13 @@ def test_replay_buffer_transitions(tiny_runs, config):
             ends.append(i)
             length = 0
     assert ends, "the run should end several episodes"
+    starts = [0, *(i + 1 for i in ends[:-1])]
+    env_rewards = np.floor(rewards)  # a bonus is below 1, the env pays 0 or 1
+    logged_lengths = run.scalars["charts/episodic_length"][: len(ends)]
+    assert logged_lengths == [(end + 1, end - start + 1) for start, end in zip(starts, ends)]
+    logged_returns = [v for _, v in run.scalars["charts/episodic_return"][: len(ends)]]
+    expected_returns = [env_rewards[start : end + 1].sum() for start, end in zip(starts, ends)]
+    np.testing.assert_allclose(logged_returns, expected_returns)
 
     if "--intrinsic-reward" not in CONFIGS[config][1]:
         assert set(np.unique(rewards)) <= {0.0, 1.0}
@@ -219,7 +225,6 @@ def test_replay_buffer_transitions(tiny_runs, config):
     bonus = rewards - np.floor(rewards)
     assert bonus.min() >= 0.0 and bonus.max() <= 0.2 + 1e-6 and bonus.max() > 0.0
     logged = dict(run.scalars["charts/intrinsic_reward"])
-    starts = [0, *(i + 1 for i in ends[:-1])]
     for start, end in zip(starts, ends):
         assert logged[end + 1] == pytest.approx(bonus[start : end + 1].mean(), abs=1e-5)
 

@@ -59,7 +59,7 @@ def minibatch(module, seed: int = 0):
     obs, actions = torch.randn(BATCH, OBS), torch.randint(0, NUM_ACTIONS, (BATCH,))
     with torch.no_grad():
         _, logp, _, value, _ = agent.get_action_and_value(obs, actions)
-    offsets = torch.linspace(-0.5, 0.5, BATCH)[torch.randperm(BATCH)]
+    offsets = torch.linspace(-0.45, 0.6, BATCH)[torch.randperm(BATCH)]  # mean log r != 0
     return agent, {
         "obs": obs,
         "actions": actions,

@@ -59,17 +59,25 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
             "deeps_sac.py",
             "--latent-constraint normalize --intrinsic-reward",
         ),
+        # The project's ablation: the forward-model loss alone shapes the encoder.
+        "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
     },
     "randomized-cartpole": {
         "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
         "dbc": ("DBC", "dbc_sac.py", RANDOMIZED_FLAGS),
         "deeps": ("DeePS", "deeps_sac.py", RANDOMIZED_FLAGS),
+        "deeps-model-only": (
+            "DeePS, model only",
+            "deeps_sac.py",
+            f"{RANDOMIZED_FLAGS} --deeps-coef 0",
+        ),
     },
     "crossing": {
         "ppo": ("PPO", "ppo_crossing.py", ""),
         "rapid": ("RAPID", "rapid_ppo.py", ""),
         "dbc": ("DBC", "dbc_ppo_crossing.py", ""),
         "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
+        "deeps-model-only": ("DeePS, model only", "deeps_ppo_crossing.py", "--deeps-coef 0"),
     },
 }
 

@@ -20,7 +20,7 @@ import os
 import random
 import sys
 import time
-from collections import deque
+from collections import defaultdict, deque
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -93,6 +93,8 @@ class Args:
     """evaluate on the test layouts every this many steps (and at the end)"""
     eval_episodes_per_layout: int = 10
     """test episodes per test layout, all run as one batched vector env"""
+    diagnostics_frequency: int = 10
+    """measure each loss term's gradient on the encoder every this many iterations"""
 
     # DBC (SPEC 8)
     bisim_coef: float = 0.5
@@ -117,6 +119,7 @@ POSITIVE_ARGS = (
     "train_return_window",
     "eval_frequency",
     "eval_episodes_per_layout",
+    "diagnostics_frequency",
     "transition_hidden_dim",
 )
 
@@ -284,26 +287,24 @@ class RewardDecoder(nn.Module):
         return self.net(next_h)
 
 
-def bisimulation_loss(
-    h: torch.Tensor,
-    rewards: torch.Tensor,
-    pred_next_h: torch.Tensor,
-    gamma: float,
-    perm: torch.Tensor,
+def bisimulation_target(
+    rewards: torch.Tensor, pred_next_h: torch.Tensor, gamma: float, perm: torch.Tensor
 ) -> torch.Tensor:
-    """DBC's loss (Zhang et al. 2021, eq. 4) in the elementwise Huber form of the reference code.
+    """DBC's target (Zhang et al. 2021, eq. 4) in the elementwise Huber form of the reference code.
 
-    Pairs (i, perm(i)); per latent dimension k:
-        target_ik = H(r_i - r_j) + gamma * H(T(h_i, a_i)_k - T(h_j, a_j)_k)     (no gradient)
-        loss = mean_ik (H(h_ik - h_jk) - target_ik)^2,
-    with H the Huber (smooth L1) penalty. Gradient reaches both members of each pair of h.
+    Pairs (i, j = perm(i)), per latent dimension k, with H the Huber (smooth L1) penalty:
+        target_ik = H(r_i - r_j) + gamma * H(T(h_i, a_i)_k - T(h_j, a_j)_k).
     """
-    with torch.no_grad():
-        reward_dist = F.smooth_l1_loss(rewards, rewards[perm], reduction="none")
-        transition_dist = F.smooth_l1_loss(pred_next_h, pred_next_h[perm], reduction="none")
-        target = reward_dist + gamma * transition_dist
+    reward_dist = F.smooth_l1_loss(rewards, rewards[perm], reduction="none")
+    transition_dist = F.smooth_l1_loss(pred_next_h, pred_next_h[perm], reduction="none")
+    return reward_dist + gamma * transition_dist
+
+
+def bisimulation_loss(h: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """DBC's loss: mean_ik (H(h_ik - h_jk) - target_ik)^2; the target is fixed, and the gradient
+    reaches both members of each pair of h."""
     z_dist = F.smooth_l1_loss(h, h[perm], reduction="none")
-    return (z_dist - target).pow(2).mean()
+    return (z_dist - target.detach()).pow(2).mean()
 
 
 def representation_losses(
@@ -315,17 +316,39 @@ def representation_losses(
     reward_decoder: RewardDecoder,
     gamma: float,
     perm: torch.Tensor,
-) -> dict[str, torch.Tensor]:
-    """DBC's bisimulation, forward-model and reward losses on a minibatch; next_h carries no gradient."""
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """DBC's bisimulation, forward-model and reward losses on a minibatch, and the metric's
+    diagnostics; next_h carries no gradient."""
     pred_next_h = transition_model(h, actions)
-    transition_loss = 0.5 * (pred_next_h - next_h).pow(2).mean()
-    reward_loss = F.mse_loss(reward_decoder(pred_next_h), rewards[:, None])
-    bisim_loss = bisimulation_loss(h, rewards[:, None], pred_next_h.detach(), gamma, perm)
-    return {
-        "bisim_loss": bisim_loss,
-        "transition_loss": transition_loss,
-        "reward_loss": reward_loss,
+    with torch.no_grad():
+        target = bisimulation_target(rewards[:, None], pred_next_h, gamma, perm)
+    losses = {
+        "bisim_loss": bisimulation_loss(h, target, perm),
+        "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
+        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), rewards[:, None]),
     }
+    with torch.no_grad():
+        metric = {
+            "learned_distance": F.smooth_l1_loss(h, h[perm]),
+            "target": target.mean(),
+            "reward_distance": (rewards - rewards[perm]).abs().mean(),
+            "embedding_std": h.std(dim=0).mean(),
+        }
+    return losses, metric
+
+
+def encoder_grad_norms(
+    terms: dict[str, torch.Tensor], encoder: nn.Module
+) -> dict[str, torch.Tensor]:
+    """L2 norm of each weighted loss term's gradient on the encoder's parameters (diagnostics)."""
+    params = list(encoder.parameters())
+    norms = {}
+    for name, term in terms.items():
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        norms[name] = torch.linalg.vector_norm(
+            torch.cat([g.flatten() for g in grads if g is not None] or [term.new_zeros(1)])
+        )
+    return norms
 
 
 def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
@@ -395,6 +418,7 @@ if __name__ == "__main__":
     global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
     train_returns: deque[float] = deque(maxlen=args.train_return_window)
     eval_history, train_history, logged = [], [], {}
+    diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     start_time, eval_time = time.time(), 0.0
     progress = tqdm(
         total=num_iterations * batch_size,
@@ -460,6 +484,7 @@ if __name__ == "__main__":
         # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
         b_inds = np.arange(batch_size)
         clipfracs = []
+        measure, grad_norms = iteration % args.diagnostics_frequency == 0, {}
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
@@ -499,7 +524,7 @@ if __name__ == "__main__":
                 with torch.no_grad():
                     next_h = agent.encoder(b_next_obs[mb_inds])
                 perm = torch.randperm(len(mb_inds), device=device)
-                repr_losses = representation_losses(
+                repr_losses, metric = representation_losses(
                     h,
                     next_h,
                     b_actions[mb_inds],
@@ -509,12 +534,16 @@ if __name__ == "__main__":
                     args.gamma,
                     perm,
                 )
-                loss = (
-                    loss
-                    + args.bisim_coef * repr_losses["bisim_loss"]
-                    + args.transition_coef * repr_losses["transition_loss"]
-                    + args.reward_coef * repr_losses["reward_loss"]
-                )
+                terms = {
+                    "rl_loss": loss,
+                    "bisim_loss": args.bisim_coef * repr_losses["bisim_loss"],
+                    "transition_loss": args.transition_coef * repr_losses["transition_loss"],
+                    "reward_loss": args.reward_coef * repr_losses["reward_loss"],
+                }
+                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration.
+                if measure and _epoch == 0 and start == 0:
+                    grad_norms = encoder_grad_norms(terms, agent.encoder)
+                loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, args.max_grad_norm)
@@ -534,6 +563,10 @@ if __name__ == "__main__":
         logged = check_finite(losses, global_step)
         for name, value in logged.items():
             writer.add_scalar(f"losses/{name}", value, global_step)
+        for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
+            for name, value in group.items():
+                diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
+                writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
         writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -582,6 +615,7 @@ if __name__ == "__main__":
             "num_episodes": num_episodes,
             **{f"final_{k}": v for k, v in logged.items()},
         },
+        "diagnostics": envs.second_half_medians(diagnostics, global_step),
         "eval_curve": eval_history,
         "train_curve": train_history,
         "wall_time": wall_time,

@@ -24,6 +24,7 @@ import os
 import random
 import sys
 import time
+from collections import defaultdict
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -310,26 +311,24 @@ class RewardDecoder(nn.Module):
         return self.net(next_h)
 
 
-def bisimulation_loss(
-    h: torch.Tensor,
-    rewards: torch.Tensor,
-    pred_next_h: torch.Tensor,
-    gamma: float,
-    perm: torch.Tensor,
+def bisimulation_target(
+    rewards: torch.Tensor, pred_next_h: torch.Tensor, gamma: float, perm: torch.Tensor
 ) -> torch.Tensor:
-    """DBC's loss (Zhang et al. 2021, eq. 4) in the elementwise Huber form of the reference code.
+    """DBC's target (Zhang et al. 2021, eq. 4) in the elementwise Huber form of the reference code.
 
-    Pairs (i, perm(i)); per latent dimension k:
-        target_ik = H(r_i - r_j) + gamma * H(T(h_i, a_i)_k - T(h_j, a_j)_k)     (no gradient)
-        loss = mean_ik (H(h_ik - h_jk) - target_ik)^2,
-    with H the Huber (smooth L1) penalty. Gradient reaches both members of each pair of h.
+    Pairs (i, j = perm(i)), per latent dimension k, with H the Huber (smooth L1) penalty:
+        target_ik = H(r_i - r_j) + gamma * H(T(h_i, a_i)_k - T(h_j, a_j)_k).
     """
-    with torch.no_grad():
-        reward_dist = F.smooth_l1_loss(rewards, rewards[perm], reduction="none")
-        transition_dist = F.smooth_l1_loss(pred_next_h, pred_next_h[perm], reduction="none")
-        target = reward_dist + gamma * transition_dist
+    reward_dist = F.smooth_l1_loss(rewards, rewards[perm], reduction="none")
+    transition_dist = F.smooth_l1_loss(pred_next_h, pred_next_h[perm], reduction="none")
+    return reward_dist + gamma * transition_dist
+
+
+def bisimulation_loss(h: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """DBC's loss: mean_ik (H(h_ik - h_jk) - target_ik)^2; the target is fixed, and the gradient
+    reaches both members of each pair of h."""
     z_dist = F.smooth_l1_loss(h, h[perm], reduction="none")
-    return (z_dist - target).pow(2).mean()
+    return (z_dist - target.detach()).pow(2).mean()
 
 
 def representation_losses(
@@ -339,20 +338,41 @@ def representation_losses(
     reward_decoder: RewardDecoder,
     gamma: float,
     perm: torch.Tensor,
-) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """DBC's bisimulation, forward-model and reward losses on a batch, and phi(s) of the batch."""
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """DBC's bisimulation, forward-model and reward losses on a batch, and the metric's diagnostics."""
     h = encoder(data["obs"])
     with torch.no_grad():
         next_h = encoder(data["next_obs"])
     pred_next_h = transition_model(h, data["actions"])
-    transition_loss = 0.5 * (pred_next_h - next_h).pow(2).mean()
-    reward_loss = F.mse_loss(reward_decoder(pred_next_h), data["rewards"])
-    bisim_loss = bisimulation_loss(h, data["rewards"], pred_next_h.detach(), gamma, perm)
-    return {
-        "bisim_loss": bisim_loss,
-        "transition_loss": transition_loss,
-        "reward_loss": reward_loss,
-    }, h
+    with torch.no_grad():
+        target = bisimulation_target(data["rewards"], pred_next_h, gamma, perm)
+    losses = {
+        "bisim_loss": bisimulation_loss(h, target, perm),
+        "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
+        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), data["rewards"]),
+    }
+    with torch.no_grad():
+        metric = {
+            "learned_distance": F.smooth_l1_loss(h, h[perm]),
+            "target": target.mean(),
+            "reward_distance": (data["rewards"] - data["rewards"][perm]).abs().mean(),
+            "embedding_std": h.std(dim=0).mean(),
+        }
+    return losses, metric
+
+
+def encoder_grad_norms(
+    terms: dict[str, torch.Tensor], encoder: nn.Module
+) -> dict[str, torch.Tensor]:
+    """L2 norm of each weighted loss term's gradient on the encoder's parameters (diagnostics)."""
+    params = list(encoder.parameters())
+    norms = {}
+    for name, term in terms.items():
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        norms[name] = torch.linalg.vector_norm(
+            torch.cat([g.flatten() for g in grads if g is not None] or [term.new_zeros(1)])
+        )
+    return norms
 
 
 @torch.no_grad()
@@ -515,6 +535,7 @@ if __name__ == "__main__":
         0.0,
     )
     logged: dict[str, float] = {}
+    diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
     progress = tqdm(
         total=args.total_timesteps,
@@ -568,6 +589,7 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             for _ in range(args.learning_starts if global_step == args.learning_starts else 1):
                 num_updates += 1
+                log_now = num_updates % args.log_frequency == 0
                 data = rb.sample(args.batch_size)
                 with torch.no_grad():
                     # Next action from the actor on the online phi(s'); target heads read the target encoder.
@@ -588,20 +610,25 @@ if __name__ == "__main__":
                 qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
                 qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
                 qf_loss = qf1_loss + qf2_loss
+                if log_now:  # diagnostics: what each loss term pulls on phi
+                    grad_norms = encoder_grad_norms({"rl_loss": qf_loss}, encoder)
                 q_optimizer.zero_grad()
                 qf_loss.backward()
                 q_optimizer.step()
 
                 # DBC: representation step, 0.5 * bisimulation + forward model + reward decoder.
                 perm = torch.randperm(args.batch_size, device=device)
-                repr_losses, h = representation_losses(
+                repr_losses, metric = representation_losses(
                     data, encoder, transition_model, reward_decoder, args.gamma, perm
                 )
-                repr_loss = (
-                    args.bisim_coef * repr_losses["bisim_loss"]
-                    + repr_losses["transition_loss"]
-                    + repr_losses["reward_loss"]
-                )
+                repr_terms = {
+                    "bisim_loss": args.bisim_coef * repr_losses["bisim_loss"],
+                    "transition_loss": repr_losses["transition_loss"],
+                    "reward_loss": repr_losses["reward_loss"],
+                }
+                repr_loss = sum(repr_terms.values())
+                if log_now:
+                    grad_norms.update(encoder_grad_norms(repr_terms, encoder))
                 encoder_optimizer.zero_grad()
                 decoder_optimizer.zero_grad()
                 repr_loss.backward()
@@ -629,7 +656,7 @@ if __name__ == "__main__":
                     soft_update(qf1, qf1_target, args.tau)
                     soft_update(qf2, qf2_target, args.tau)
 
-                if num_updates % args.log_frequency == 0:
+                if log_now:
                     losses = {
                         "qf1_loss": qf1_loss,
                         "qf2_loss": qf2_loss,
@@ -642,6 +669,10 @@ if __name__ == "__main__":
                     logged = check_finite(losses, global_step)
                     for name, value in logged.items():
                         writer.add_scalar(f"losses/{name}", value, global_step)
+                    for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
+                        for name, value in group.items():
+                            diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
+                            writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
                     writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
                     writer.add_scalar("losses/alpha", alpha.item(), global_step)
                     writer.add_scalar(
@@ -699,6 +730,7 @@ if __name__ == "__main__":
             "num_updates": num_updates,
             **{f"final_{k}": v for k, v in logged.items()},
         },
+        "diagnostics": envs.second_half_medians(diagnostics, args.total_timesteps),
         "eval_curve": eval_history,
         "wall_time": wall_time,
         "sps": args.total_timesteps / wall_time,

@@ -22,7 +22,7 @@ import os
 import random
 import sys
 import time
-from collections import deque
+from collections import defaultdict, deque
 from dataclasses import asdict, dataclass
 from typing import Optional
 
@@ -95,6 +95,8 @@ class Args:
     """evaluate on the test layouts every this many steps (and at the end)"""
     eval_episodes_per_layout: int = 10
     """test episodes per test layout, all run as one batched vector env"""
+    diagnostics_frequency: int = 10
+    """measure each loss term's gradient on the encoder every this many iterations"""
 
     # RAPID (SPEC 7)
     ranking_buffer_size: int = 10_000
@@ -135,6 +137,7 @@ POSITIVE_ARGS = (
     "train_return_window",
     "eval_frequency",
     "eval_episodes_per_layout",
+    "diagnostics_frequency",
     "ranking_buffer_size",
     "imitation_batch_size",
     "transition_hidden_dim",
@@ -446,19 +449,21 @@ def next_latents(transition_model: TransitionModel, projection: Projection, h: t
     return projection(next_h).view(batch, num_actions, -1)
 
 
-def deeps_loss(
-    z: torch.Tensor, next_z: torch.Tensor, probs: torch.Tensor, gamma: float, perm: torch.Tensor
+def deeps_target(
+    probs: torch.Tensor, next_z: torch.Tensor, gamma: float, perm: torch.Tensor
 ) -> torch.Tensor:
-    """DeePS's loss on pairs (i, j = perm(i)), the PSM recursion (Agarwal et al. 2021):
+    """The right side of the PSM recursion (Agarwal et al. 2021) on pairs (i, j = perm(i)):
 
-    target_ij = (1 - gamma) * D_ij + gamma * W_ij     (no gradient)
-    loss = mean_i (d(z_i, z_j) - target_ij)^2,   z = psi(phi(s)).
+    target_ij = (1 - gamma) * D_ij + gamma * W_ij,   D the total variation, W of next_z (B, A, K).
     """
-    with torch.no_grad():
-        policy_dist = total_variation(probs, probs[perm])
-        next_dist = expected_next_distance(probs, probs[perm], next_z, next_z[perm])
-        target = (1 - gamma) * policy_dist + gamma * next_dist
-    return (latent_distance(z, z[perm]) - target).pow(2).mean()
+    policy_dist = total_variation(probs, probs[perm])
+    next_dist = expected_next_distance(probs, probs[perm], next_z, next_z[perm])
+    return (1 - gamma) * policy_dist + gamma * next_dist
+
+
+def deeps_loss(z: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """DeePS's loss: mean_i (d(z_i, z_j) - target_ij)^2, z = psi(phi(s)); the target is fixed."""
+    return (latent_distance(z, z[perm]) - target.detach()).pow(2).mean()
 
 
 def representation_losses(
@@ -471,19 +476,39 @@ def representation_losses(
     gamma: float,
     perm: torch.Tensor,
     aggregating: bool,
-) -> dict[str, torch.Tensor]:
-    """Forward-model loss (always) and DeePS loss (from the switch on) on a minibatch.
-
-    next_h and probs (the policy at h) carry no gradient. Also returns the mean policy distance.
-    """
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """Forward-model loss (always) and DeePS loss (from the switch on) on a minibatch, and the
+    metric's diagnostics; next_h and probs (the policy at h) carry no gradient."""
     pred_next_h = transition_model(h, actions)
     losses = {"transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean()}
+    z = projection(h)
     if aggregating:
         with torch.no_grad():
-            next_z = next_latents(transition_model, projection, h)
-        losses["deeps_loss"] = deeps_loss(projection(h), next_z, probs, gamma, perm)
-    losses["policy_distance"] = total_variation(probs, probs[perm]).mean()
-    return losses
+            target = deeps_target(probs, next_latents(transition_model, projection, h), gamma, perm)
+        losses["deeps_loss"] = deeps_loss(z, target, perm)
+    with torch.no_grad():
+        metric = {
+            "learned_distance": latent_distance(z, z[perm]).mean(),
+            "policy_distance": total_variation(probs, probs[perm]).mean(),
+            "embedding_std": z.std(dim=0).mean(),
+        }
+        if aggregating:
+            metric["target"] = target.mean()
+    return losses, metric
+
+
+def encoder_grad_norms(
+    terms: dict[str, torch.Tensor], encoder: nn.Module
+) -> dict[str, torch.Tensor]:
+    """L2 norm of each weighted loss term's gradient on the encoder's parameters (diagnostics)."""
+    params = list(encoder.parameters())
+    norms = {}
+    for name, term in terms.items():
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        norms[name] = torch.linalg.vector_norm(
+            torch.cat([g.flatten() for g in grads if g is not None] or [term.new_zeros(1)])
+        )
+    return norms
 
 
 def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
@@ -557,6 +582,7 @@ if __name__ == "__main__":
     global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
     train_returns: deque[float] = deque(maxlen=args.train_return_window)
     eval_history, train_history, logged = [], [], {}
+    diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     start_time, eval_time = time.time(), 0.0
     progress = tqdm(
         total=num_iterations * batch_size,
@@ -634,6 +660,7 @@ if __name__ == "__main__":
         # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
         b_inds = np.arange(batch_size)
         clipfracs = []
+        measure, grad_norms = iteration % args.diagnostics_frequency == 0, {}
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
@@ -674,7 +701,7 @@ if __name__ == "__main__":
                     next_h = agent.encoder(b_next_obs[mb_inds])
                     probs = torch.softmax(agent.actor(h), dim=-1)
                 perm = torch.randperm(len(mb_inds), device=device)
-                repr_losses = representation_losses(
+                repr_losses, metric = representation_losses(
                     h,
                     next_h,
                     b_actions[mb_inds],
@@ -685,9 +712,16 @@ if __name__ == "__main__":
                     perm,
                     aggregating,
                 )
-                loss = loss + args.transition_coef * repr_losses["transition_loss"]
+                terms = {
+                    "rl_loss": loss,
+                    "transition_loss": args.transition_coef * repr_losses["transition_loss"],
+                }
                 if aggregating:
-                    loss = loss + args.deeps_coef * repr_losses["deeps_loss"]
+                    terms["deeps_loss"] = args.deeps_coef * repr_losses["deeps_loss"]
+                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration.
+                if measure and _epoch == 0 and start == 0:
+                    grad_norms = encoder_grad_norms(terms, agent.encoder)
+                loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, args.max_grad_norm)
@@ -719,10 +753,13 @@ if __name__ == "__main__":
         if finished_episodes and args.imitation_steps:
             losses["imitation_loss"] = il_loss
         logged = check_finite(losses, global_step)
-        writer.add_scalar("charts/policy_distance", logged.pop("policy_distance"), global_step)
         writer.add_scalar("charts/phase", float(aggregating), global_step)
         for name, value in logged.items():
             writer.add_scalar(f"losses/{name}", value, global_step)
+        for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
+            for name, value in group.items():
+                diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
+                writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
         writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
@@ -771,6 +808,7 @@ if __name__ == "__main__":
             "num_episodes": num_episodes,
             **{f"final_{k}": v for k, v in logged.items()},
         },
+        "diagnostics": envs.second_half_medians(diagnostics, global_step),
         "eval_curve": eval_history,
         "train_curve": train_history,
         "wall_time": wall_time,

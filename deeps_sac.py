@@ -25,6 +25,7 @@ import os
 import random
 import sys
 import time
+from collections import defaultdict
 from dataclasses import asdict, dataclass
 from typing import Literal, Optional
 
@@ -324,25 +325,21 @@ def latent_distance(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     return (u - v).abs().mean(dim=-1)
 
 
-def deeps_loss(
-    z: torch.Tensor,
-    policy_next_z: torch.Tensor,
-    policy_dist: torch.Tensor,
-    gamma: float,
-    perm: torch.Tensor,
+def deeps_target(
+    policy_next_z: torch.Tensor, policy_dist: torch.Tensor, gamma: float, perm: torch.Tensor
 ) -> torch.Tensor:
-    """DeePS's loss: the PSM recursion (Agarwal et al. 2021) fitted on pairs (i, j = perm(i)).
+    """The right side of the PSM recursion (Agarwal et al. 2021) on pairs (i, j = perm(i)):
 
-        target_ij = (1 - gamma) * D_ij + gamma * d(z'_i, z'_j)     (no gradient)
-        loss = mean_i (d(z_i, z_j) - target_ij)^2,
-    z = psi(phi(s)), z' = psi(T(phi(s), tanh mu(phi(s)))) the next state under the policy, D the
-    policy distance. The (1 - gamma, gamma) weights keep the fixed point within max D = 2.
+        target_ij = (1 - gamma) * D_ij + gamma * d(z'_i, z'_j),
+    z' = psi(T(phi(s), tanh mu(phi(s)))) the next state under the policy, D the policy distance.
+    The (1 - gamma, gamma) weights keep the fixed point within max D = 2.
     """
-    with torch.no_grad():
-        target = (1 - gamma) * policy_dist + gamma * latent_distance(
-            policy_next_z, policy_next_z[perm]
-        )
-    return (latent_distance(z, z[perm]) - target).pow(2).mean()
+    return (1 - gamma) * policy_dist + gamma * latent_distance(policy_next_z, policy_next_z[perm])
+
+
+def deeps_loss(z: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
+    """DeePS's loss: mean_i (d(z_i, z_j) - target_ij)^2, z = psi(phi(s)); the target is fixed."""
+    return (latent_distance(z, z[perm]) - target.detach()).pow(2).mean()
 
 
 def representation_losses(
@@ -353,23 +350,45 @@ def representation_losses(
     actor: Actor,
     gamma: float,
     perm: torch.Tensor,
-) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """DeePS's loss and the forward-model loss on a batch, the batch's mean policy distance, and phi(s)."""
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """DeePS's loss and the forward-model loss on a batch, and the metric's diagnostics."""
     h = encoder(data["obs"])
     with torch.no_grad():
         next_h = encoder(data["next_obs"])
         mean, _ = actor(h)
         policy_dist = policy_distance(mean, mean[perm])
         # The next state under the policy's own action, not the buffer's (SPEC 5, Decision).
-        policy_next_z = projection(transition_model(h, torch.tanh(mean)))
+        target = deeps_target(
+            projection(transition_model(h, torch.tanh(mean))), policy_dist, gamma, perm
+        )
     pred_next_h = transition_model(h, data["actions"])  # T is trained on the buffer's actions
-    transition_loss = 0.5 * (pred_next_h - next_h).pow(2).mean()
-    loss = deeps_loss(projection(h), policy_next_z, policy_dist, gamma, perm)
-    return {
-        "deeps_loss": loss,
-        "transition_loss": transition_loss,
-        "policy_distance": policy_dist.mean(),
-    }, h
+    z = projection(h)
+    losses = {
+        "deeps_loss": deeps_loss(z, target, perm),
+        "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
+    }
+    with torch.no_grad():
+        metric = {
+            "learned_distance": latent_distance(z, z[perm]).mean(),
+            "target": target.mean(),
+            "policy_distance": policy_dist.mean(),
+            "embedding_std": z.std(dim=0).mean(),
+        }
+    return losses, metric
+
+
+def encoder_grad_norms(
+    terms: dict[str, torch.Tensor], encoder: nn.Module
+) -> dict[str, torch.Tensor]:
+    """L2 norm of each weighted loss term's gradient on the encoder's parameters (diagnostics)."""
+    params = list(encoder.parameters())
+    norms = {}
+    for name, term in terms.items():
+        grads = torch.autograd.grad(term, params, retain_graph=True, allow_unused=True)
+        norms[name] = torch.linalg.vector_norm(
+            torch.cat([g.flatten() for g in grads if g is not None] or [term.new_zeros(1)])
+        )
+    return norms
 
 
 @torch.no_grad()
@@ -536,6 +555,7 @@ if __name__ == "__main__":
         0.0,
     )
     logged: dict[str, float] = {}
+    diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
     progress = tqdm(
         total=args.total_timesteps,
@@ -589,6 +609,7 @@ if __name__ == "__main__":
         if global_step >= args.learning_starts:
             for _ in range(args.learning_starts if global_step == args.learning_starts else 1):
                 num_updates += 1
+                log_now = num_updates % args.log_frequency == 0
                 data = rb.sample(args.batch_size)
                 with torch.no_grad():
                     # Next action from the actor on the online phi(s'); target heads read the target encoder.
@@ -609,18 +630,24 @@ if __name__ == "__main__":
                 qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
                 qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
                 qf_loss = qf1_loss + qf2_loss
+                if log_now:  # diagnostics: what each loss term pulls on phi
+                    grad_norms = encoder_grad_norms({"rl_loss": qf_loss}, encoder)
                 q_optimizer.zero_grad()
                 qf_loss.backward()
                 q_optimizer.step()
 
                 # DeePS: representation step, 0.5 * DeePS loss + forward model.
                 perm = torch.randperm(args.batch_size, device=device)
-                repr_losses, h = representation_losses(
+                repr_losses, metric = representation_losses(
                     data, encoder, transition_model, projection, actor, args.gamma, perm
                 )
-                repr_loss = (
-                    args.deeps_coef * repr_losses["deeps_loss"] + repr_losses["transition_loss"]
-                )
+                repr_terms = {
+                    "deeps_loss": args.deeps_coef * repr_losses["deeps_loss"],
+                    "transition_loss": repr_losses["transition_loss"],
+                }
+                repr_loss = sum(repr_terms.values())
+                if log_now:
+                    grad_norms.update(encoder_grad_norms(repr_terms, encoder))
                 encoder_optimizer.zero_grad()
                 decoder_optimizer.zero_grad()
                 repr_loss.backward()
@@ -648,7 +675,7 @@ if __name__ == "__main__":
                     soft_update(qf1, qf1_target, args.tau)
                     soft_update(qf2, qf2_target, args.tau)
 
-                if num_updates % args.log_frequency == 0:
+                if log_now:
                     losses = {
                         "qf1_loss": qf1_loss,
                         "qf2_loss": qf2_loss,
@@ -658,11 +685,13 @@ if __name__ == "__main__":
                     if args.autotune:
                         losses["alpha_loss"] = alpha_loss
                     losses.update(repr_losses)
-                    policy_dist = losses.pop("policy_distance").item()
-                    writer.add_scalar("charts/policy_distance", policy_dist, global_step)
                     logged = check_finite(losses, global_step)
                     for name, value in logged.items():
                         writer.add_scalar(f"losses/{name}", value, global_step)
+                    for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
+                        for name, value in group.items():
+                            diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
+                            writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
                     writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
                     writer.add_scalar("losses/alpha", alpha.item(), global_step)
                     writer.add_scalar(
@@ -720,6 +749,7 @@ if __name__ == "__main__":
             "num_updates": num_updates,
             **{f"final_{k}": v for k, v in logged.items()},
         },
+        "diagnostics": envs.second_half_medians(diagnostics, args.total_timesteps),
         "eval_curve": eval_history,
         "wall_time": wall_time,
         "sps": args.total_timesteps / wall_time,

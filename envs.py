@@ -251,3 +251,17 @@ def code_version() -> str | None:
     except (OSError, subprocess.CalledProcessError):
         return None
     return commit + ("-dirty" if changes else "")
+
+
+def second_half_medians(history: dict[str, list[tuple[int, float]]], total_steps: int) -> dict:
+    """Median of each logged diagnostic over the points logged after step total_steps / 2.
+
+    The scripts keep these in summary.json, so a run's late-training gradient norms and metric
+    distances can be read without its event file. A diagnostic never logged there is left out.
+    """
+    medians = {}
+    for name, points in history.items():
+        late = [value for step, value in points if step > total_steps / 2]
+        if late:
+            medians[name] = float(np.median(late))
+    return medians

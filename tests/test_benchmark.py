@@ -63,6 +63,11 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             ("--latent-constraint", "normalize", "--intrinsic-reward"),
             {**IR, "latent_constraint": "normalize"},
         ),
+        "deeps-model-only": (
+            "deeps_sac.py",
+            ("--deeps-coef", "0"),
+            {**NO_IR, "latent_constraint": "projection", "deeps_coef": 0.0},
+        ),
     },
     "randomized-cartpole": {
         "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
@@ -72,12 +77,18 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             tuple(RANDOMIZED),
             {**RANDOMIZED_ATTRS, **NO_IR, "latent_constraint": "projection"},
         ),
+        "deeps-model-only": (
+            "deeps_sac.py",
+            (*RANDOMIZED, "--deeps-coef", "0"),
+            {**RANDOMIZED_ATTRS, **NO_IR, "deeps_coef": 0.0},
+        ),
     },
     "crossing": {
         "ppo": ("ppo_crossing.py", (), {}),
         "rapid": ("rapid_ppo.py", (), {}),
         "dbc": ("dbc_ppo_crossing.py", (), {}),
         "deeps": ("deeps_ppo_crossing.py", (), {}),
+        "deeps-model-only": ("deeps_ppo_crossing.py", ("--deeps-coef", "0"), {"deeps_coef": 0.0}),
     },
 }
 SETTINGS = {"sparse-cartpole": NOISES, "randomized-cartpole": NOISES, "crossing": (None,)}

@@ -45,7 +45,7 @@ BASE_ARGS = [
     "--no-progress-bar",
 ]
 RANKING_ARGS = ["--ranking-buffer-size", "200", "--imitation-batch-size", "16"]
-SMALL_MODEL = ["--transition-hidden-dim", "32"]
+SMALL_MODEL = ["--transition-hidden-dim", "32", "--diagnostics-frequency", "2"]
 # Crossing truncates at 324 steps, so a random policy ends an episode at least every 324 steps:
 # 1024 steps give RAPID / DeePS finished episodes to imitate before DeePS's switch at 512.
 CONFIGS = {
@@ -75,8 +75,19 @@ SCRIPT_TAGS = {
         "losses/transition_loss",
         "losses/deeps_loss",
         "charts/phase",
-        "charts/policy_distance",
     },
+}
+# The metric's diagnostics: per-term gradient norms on phi every --diagnostics-frequency
+# iterations, the metric's batch means every iteration (the target only once DeePS aggregates).
+GRAD_NORM_TAGS = {
+    DBC: {f"grad_norms/{t}" for t in ("rl_loss", "bisim_loss", "transition_loss", "reward_loss")},
+    DEEPS: {f"grad_norms/{t}" for t in ("rl_loss", "transition_loss", "deeps_loss")},
+}
+METRIC_TAGS = {
+    DBC: {f"metric/{t}" for t in ("learned_distance", "target", "reward_distance")}
+    | {"metric/embedding_std"},
+    DEEPS: {f"metric/{t}" for t in ("learned_distance", "target", "policy_distance")}
+    | {"metric/embedding_std"},
 }
 SAVED_NETWORKS = {
     PPO: {"agent"},
@@ -226,8 +237,31 @@ def test_deeps_switches_from_imitation_to_aggregation(crossing_runs):
     ]
     assert all(s <= SWITCH for s in steps_of(scalars, "losses/imitation_loss"))
     assert steps_of(scalars, "losses/transition_loss") == iteration_steps(total)
-    assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "charts/policy_distance"))
     assert all(v >= 0.0 for v in values_at(scalars, "losses/deeps_loss"))
+
+
+@pytest.mark.parametrize("config", ["dbc", "deeps"])
+def test_metric_diagnostics(crossing_runs, config):
+    """Gradient norms every 2nd iteration (DeePS's own only after the switch), the metric's means
+    every iteration (DeePS's target only after it), and their second-half medians in summary.json."""
+    script, total, _ = CONFIGS[config]
+    run = crossing_runs(config)
+    scalars, steps = run.scalars, iteration_steps(total)
+    after = SWITCH if script == DEEPS else 0
+    for tag in GRAD_NORM_TAGS[script]:
+        start = after if tag == "grad_norms/deeps_loss" else 0
+        assert steps_of(scalars, tag) == [s for s in steps[1::2] if s > start], tag
+        assert all(v > 0 for v in values_at(scalars, tag)), tag
+    for tag in METRIC_TAGS[script]:
+        start = after if tag == "metric/target" else 0
+        assert steps_of(scalars, tag) == [s for s in steps if s > start], tag
+    if script == DEEPS:
+        assert all(0.0 <= v <= 1.0 for v in values_at(scalars, "metric/policy_distance"))
+    diagnostics = run.summary["diagnostics"]
+    assert set(diagnostics) == GRAD_NORM_TAGS[script] | METRIC_TAGS[script]
+    for tag, value in diagnostics.items():
+        late = [v for step, v in scalars[tag] if step > total / 2]
+        assert value == pytest.approx(float(np.median(late)), rel=1e-6), tag
 
 
 # Fresh networks of the tiny runs' sizes, to load the checkpoint into.

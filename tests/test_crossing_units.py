@@ -512,12 +512,20 @@ def test_bisimulation_loss_hand_value():
     h = torch.tensor([[0.0, 0.0], [0.5, 3.0]], requires_grad=True)
     rewards = torch.tensor([[0.5], [0.0]])
     pred_next_h = torch.tensor([[0.0, 0.0], [2.0, 0.5]], requires_grad=True)
-    loss = dbc_ppo_crossing.bisimulation_loss(h, rewards, pred_next_h, 0.5, torch.tensor([1, 0]))
+    perm = torch.tensor([1, 0])
+    target = dbc_ppo_crossing.bisimulation_target(rewards, pred_next_h, 0.5, perm)
+    torch.testing.assert_close(target.detach()[0], torch.tensor([0.875, 0.1875]))
+    loss = dbc_ppo_crossing.bisimulation_loss(h, target, perm)
     assert loss.shape == ()
     assert loss.item() == pytest.approx((0.5625 + 5.34765625) / 2, rel=1e-6)
     loss.backward()
     assert pred_next_h.grad is None  # the target carries no gradient
     assert h.grad.abs().sum() > 0
+
+
+def huber(x: torch.Tensor) -> torch.Tensor:
+    """The Huber penalty with threshold 1, written from its definition."""
+    return torch.where(x.abs() < 1, 0.5 * x**2, x.abs() - 0.5)
 
 
 def model_batch(module, seed: int, batch: int = 8, feature_dim: int = 16):
@@ -541,16 +549,21 @@ def check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions) -
 def test_dbc_representation_losses():
     model, h, next_h, actions, perm = model_batch(dbc_ppo_crossing, seed=4)
     decoder, rewards = dbc_ppo_crossing.RewardDecoder(16, 32), torch.rand(8)
-    losses = dbc_ppo_crossing.representation_losses(
+    losses, metric = dbc_ppo_crossing.representation_losses(
         h, next_h, actions, rewards, model, decoder, 0.99, perm
     )
     keys = {"bisim_loss", "transition_loss", "reward_loss"}
     pred = check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
     torch.testing.assert_close(losses["reward_loss"], ((decoder(pred)[:, 0] - rewards) ** 2).mean())
-    torch.testing.assert_close(
-        losses["bisim_loss"],
-        dbc_ppo_crossing.bisimulation_loss(h, rewards[:, None], pred, 0.99, perm),
-    )
+    with torch.no_grad():
+        r = rewards[:, None]
+        target = huber(r - r[perm]) + 0.99 * huber(pred - pred[perm])
+        learned = huber(h - h[perm])
+    torch.testing.assert_close(losses["bisim_loss"], ((learned - target) ** 2).mean())
+    torch.testing.assert_close(metric["learned_distance"], learned.mean())
+    torch.testing.assert_close(metric["target"], target.mean())
+    torch.testing.assert_close(metric["reward_distance"], (rewards - rewards[perm]).abs().mean())
+    torch.testing.assert_close(metric["embedding_std"], h.detach().std(0).mean())
     # The bisimulation loss trains the encoder's output, not the forward model.
     losses["bisim_loss"].backward()
     assert h.grad.abs().sum() > 0
@@ -647,7 +660,9 @@ def test_deeps_loss_hand_value_and_stopped_target():
     next_z = NEXT_Z_I.clone().requires_grad_(True)
     probs = PROBS_I.clone().requires_grad_(True)
     perm = torch.tensor([1, 0])
-    loss = deeps_ppo_crossing.deeps_loss(z, next_z, probs, 0.5, perm)
+    target = deeps_ppo_crossing.deeps_target(probs, next_z, 0.5, perm)
+    torch.testing.assert_close(target.detach(), torch.tensor([0.8125, 0.8125]))
+    loss = deeps_ppo_crossing.deeps_loss(z, target, perm)
     assert loss.shape == ()
     assert loss.item() == pytest.approx(0.00390625, rel=1e-6)
     loss.backward()
@@ -662,16 +677,33 @@ def test_deeps_representation_losses(aggregating):
     model, h, next_h, actions, perm = model_batch(deeps_ppo_crossing, seed=7)
     projection = deeps_ppo_crossing.Projection(16, 8)
     probs = torch.softmax(torch.randn(8, NUM_ACTIONS), dim=-1)
-    losses = deeps_ppo_crossing.representation_losses(
+    losses, metric = deeps_ppo_crossing.representation_losses(
         h, next_h, actions, probs, model, projection, 0.99, perm, aggregating
     )
-    keys = {"transition_loss", "policy_distance"} | ({"deeps_loss"} if aggregating else set())
+    keys = {"transition_loss"} | ({"deeps_loss"} if aggregating else set())
     check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
-    torch.testing.assert_close(losses["policy_distance"], TV(probs, probs[perm]).mean())
+    tv = 0.5 * (probs - probs[perm]).abs().sum(1)
+    torch.testing.assert_close(metric["policy_distance"], tv.mean())
+    with torch.no_grad():
+        z = projection(h)
+        learned = (z - z[perm]).abs().mean(1)
+    torch.testing.assert_close(metric["learned_distance"], learned.mean())
+    torch.testing.assert_close(metric["embedding_std"], z.std(0).mean())
+    assert ("target" in metric) == aggregating
     if aggregating:
-        next_z = deeps_ppo_crossing.next_latents(model, projection, h)
-        hand = deeps_ppo_crossing.deeps_loss(projection(h), next_z, probs, 0.99, perm)
-        torch.testing.assert_close(losses["deeps_loss"], hand)
+        with torch.no_grad():
+            next_z = torch.stack(
+                [
+                    projection(model(h, torch.full((8,), a, dtype=torch.long)))
+                    for a in range(NUM_ACTIONS)
+                ],
+                1,
+            )
+            pair = (next_z[:, :, None, :] - next_z[perm][:, None, :, :]).abs().mean(-1)
+            w = (probs[:, :, None] * probs[perm][:, None, :] * pair).sum((1, 2))
+            target = 0.01 * tv + 0.99 * w
+        torch.testing.assert_close(metric["target"], target.mean())
+        torch.testing.assert_close(losses["deeps_loss"], ((learned - target) ** 2).mean())
         # The DeePS loss trains encoder output and projection, not the forward model.
         losses["deeps_loss"].backward()
         assert h.grad.abs().sum() > 0

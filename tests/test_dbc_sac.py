@@ -36,6 +36,11 @@ def nets():
 # ---------------------------------------------------------------------------------------------
 
 
+def huber(x: torch.Tensor) -> torch.Tensor:
+    """The Huber penalty with threshold 1, written from its definition."""
+    return torch.where(x.abs() < 1, 0.5 * x**2, x.abs() - 0.5)
+
+
 def test_bisimulation_loss_hand_value():
     """Batch 3, 2 latent dims, pairs (0, 1), (1, 2), (2, 0); H(x) = x^2/2 if |x| < 1 else |x| - 1/2.
 
@@ -52,7 +57,9 @@ def test_bisimulation_loss_hand_value():
     rewards = torch.tensor([[2.0], [0.0], [0.5]])
     pred_next_h = torch.tensor([[0.2, 0.0], [0.0, 2.0], [0.4, -0.5]])
     perm = torch.tensor([1, 2, 0])
-    loss = dbc_sac.bisimulation_loss(h, rewards, pred_next_h, 0.5, perm)
+    target = dbc_sac.bisimulation_target(rewards, pred_next_h, 0.5, perm)
+    torch.testing.assert_close(target, torch.tensor([[1.51, 2.25], [0.165, 1.125], [1.01, 1.0625]]))
+    loss = dbc_sac.bisimulation_loss(h, target, perm)
     assert loss.shape == ()
     assert loss.item() == pytest.approx(0.565846875, rel=1e-6)
 
@@ -64,7 +71,8 @@ def test_bisimulation_loss_gradients():
     rewards = torch.randn(4, 1, requires_grad=True)
     pred_next_h = torch.randn(4, 2, requires_grad=True)
     perm = torch.tensor([1, 0, 2, 3])  # rows 0 and 1 form a pair, rows 2 and 3 meet themselves
-    loss = dbc_sac.bisimulation_loss(h, rewards, pred_next_h, 0.99, perm)
+    target = dbc_sac.bisimulation_target(rewards, pred_next_h, 0.99, perm)
+    loss = dbc_sac.bisimulation_loss(h, target, perm)
     assert loss.shape == ()
     loss.backward()
     assert pred_next_h.grad is None and rewards.grad is None
@@ -160,22 +168,29 @@ def test_intrinsic_reward_small_errors_are_not_clipped(nets):
 def test_representation_losses_values_and_shapes(nets):
     encoder, transition_model, reward_decoder = nets
     data, perm = make_batch(8), torch.randperm(8)
-    losses, h = dbc_sac.representation_losses(
+    losses, metric = dbc_sac.representation_losses(
         data, encoder, transition_model, reward_decoder, 0.99, perm
     )
     assert set(losses) == {"bisim_loss", "transition_loss", "reward_loss"}
     assert all(v.shape == () for v in losses.values())
-    assert h.shape == (8, 50)
     with torch.no_grad():
         h_ref = encoder(data["obs"])
         pred = transition_model(h_ref, data["actions"])
         transition_ref = 0.5 * (pred - encoder(data["next_obs"])).pow(2).mean()
         reward_ref = (reward_decoder(pred) - data["rewards"]).pow(2).mean()
-        bisim_ref = dbc_sac.bisimulation_loss(h_ref, data["rewards"], pred, 0.99, perm)
-    torch.testing.assert_close(h.detach(), h_ref)
+        r = data["rewards"]
+        target_ref = huber(r - r[perm]) + 0.99 * huber(pred - pred[perm])
+        bisim_ref = (huber(h_ref - h_ref[perm]) - target_ref).pow(2).mean()
     torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
     torch.testing.assert_close(losses["reward_loss"].detach(), reward_ref)
     torch.testing.assert_close(losses["bisim_loss"].detach(), bisim_ref)
+    # The diagnostics, each from its definition.
+    assert set(metric) == {"learned_distance", "target", "reward_distance", "embedding_std"}
+    torch.testing.assert_close(metric["learned_distance"], huber(h_ref - h_ref[perm]).mean())
+    torch.testing.assert_close(metric["target"], target_ref.mean())
+    torch.testing.assert_close(metric["reward_distance"], (r - r[perm]).abs().mean())
+    std_ref = ((h_ref - h_ref.mean(0)).pow(2).sum(0) / 7).sqrt().mean()
+    torch.testing.assert_close(metric["embedding_std"], std_ref)
 
 
 def test_bisimulation_loss_trains_only_the_encoder(nets):

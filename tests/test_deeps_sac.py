@@ -79,7 +79,10 @@ def test_deeps_loss_hand_value_and_gradients():
     z = torch.tensor([[0.0, 0.0], [1.0, 0.5], [-0.5, 0.5]], requires_grad=True)
     policy_next_z = torch.tensor([[0.2, 0.2], [0.2, -0.2], [1.0, 1.0]], requires_grad=True)
     policy_dist = torch.tensor([0.5, 1.0, 0.0], requires_grad=True)
-    loss = deeps_sac.deeps_loss(z, policy_next_z, policy_dist, 0.9, torch.tensor([1, 2, 0]))
+    perm = torch.tensor([1, 2, 0])
+    target = deeps_sac.deeps_target(policy_next_z, policy_dist, 0.9, perm)
+    torch.testing.assert_close(target, torch.tensor([0.23, 1.0, 0.72]))
+    loss = deeps_sac.deeps_loss(z, target, perm)
     assert loss.shape == ()
     assert loss.item() == pytest.approx(0.1271, rel=1e-5)
     loss.backward()
@@ -113,25 +116,37 @@ def deeps_value(data, nets, perm) -> torch.Tensor:
     return losses["deeps_loss"].detach()
 
 
+def _base_metric(data, nets, perm) -> torch.Tensor:
+    _, metric = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    return torch.stack([metric["policy_distance"], metric["target"]])
+
+
 def test_representation_losses_values_and_shapes(nets):
     encoder, transition_model, projection, actor = nets
     data, perm = make_batch(8), torch.randperm(8)
-    losses, h = deeps_sac.representation_losses(data, *nets, 0.99, perm)
-    assert set(losses) == {"deeps_loss", "transition_loss", "policy_distance"}
+    losses, metric = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    assert set(losses) == {"deeps_loss", "transition_loss"}
     assert all(v.shape == () for v in losses.values())
-    assert h.shape == (8, 50)
     with torch.no_grad():
         h_ref = encoder(data["obs"])
         mean, _ = actor(h_ref)
-        dist = deeps_sac.policy_distance(mean, mean[perm])
+        dist = (torch.tanh(mean) - torch.tanh(mean[perm])).abs().mean(1)
         next_z = projection(transition_model(h_ref, torch.tanh(mean)))  # the policy's action
-        deeps_ref = deeps_sac.deeps_loss(projection(h_ref), next_z, dist, 0.99, perm)
+        target_ref = 0.01 * dist + 0.99 * (next_z - next_z[perm]).abs().mean(1)
+        z = projection(h_ref)
+        learned_ref = (z - z[perm]).abs().mean(1)
+        deeps_ref = (learned_ref - target_ref).pow(2).mean()
         pred = transition_model(h_ref, data["actions"])  # T itself learns the buffer's actions
         transition_ref = 0.5 * (pred - encoder(data["next_obs"])).pow(2).mean()
-    torch.testing.assert_close(losses["policy_distance"], dist.mean())
-    assert 0.0 <= losses["policy_distance"].item() <= 2.0
     torch.testing.assert_close(losses["deeps_loss"].detach(), deeps_ref)
     torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
+    # The diagnostics, each from its definition.
+    assert set(metric) == {"learned_distance", "target", "policy_distance", "embedding_std"}
+    torch.testing.assert_close(metric["learned_distance"], learned_ref.mean())
+    torch.testing.assert_close(metric["target"], target_ref.mean())
+    torch.testing.assert_close(metric["policy_distance"], dist.mean())
+    std_ref = ((z - z.mean(0)).pow(2).sum(0) / 7).sqrt().mean()
+    torch.testing.assert_close(metric["embedding_std"], std_ref)
 
 
 def test_deeps_loss_uses_the_policy_not_the_buffer_actions(nets):
@@ -140,7 +155,7 @@ def test_deeps_loss_uses_the_policy_not_the_buffer_actions(nets):
     base, _ = deeps_sac.representation_losses(data, *nets, 0.99, perm)
     changed, _ = deeps_sac.representation_losses(other_actions, *nets, 0.99, perm)
     assert torch.equal(base["deeps_loss"], changed["deeps_loss"])
-    assert torch.equal(base["policy_distance"], changed["policy_distance"])
+    assert torch.equal(_base_metric(data, nets, perm), _base_metric(other_actions, nets, perm))
     assert not torch.equal(base["transition_loss"], changed["transition_loss"])
 
     encoder, transition_model, projection, actor = nets
@@ -173,12 +188,14 @@ def test_representation_losses_without_projection(nets, max_norm):
     data, perm = make_batch(8), torch.randperm(8)
     data["obs"] = 10 * data["obs"]  # far enough out for the ball to bind under normalize
     identity_nets = (encoder, model, torch.nn.Identity(), actor)
-    losses, h = deeps_sac.representation_losses(data, *identity_nets, 0.99, perm)
+    losses, _ = deeps_sac.representation_losses(data, *identity_nets, 0.99, perm)
     with torch.no_grad():
+        h = encoder(data["obs"])
         mean, _ = actor(h)
         next_h = model(h, torch.tanh(mean))
         dist = deeps_sac.policy_distance(mean, mean[perm])
-        expected = deeps_sac.deeps_loss(h, next_h, dist, 0.99, perm)
+        target = 0.01 * dist + 0.99 * (next_h - next_h[perm]).abs().mean(1)
+        expected = ((h - h[perm]).abs().mean(1) - target).pow(2).mean()
     torch.testing.assert_close(losses["deeps_loss"].detach(), expected)
     if max_norm is not None:
         assert h.norm(dim=1).max() <= max_norm * (1 + 1e-5)

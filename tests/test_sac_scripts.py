@@ -52,10 +52,25 @@ COMMON_TAGS = {
     "losses/alpha_loss",
     "eval/episodic_return",
 }
+# The metric's diagnostics (issue on DeePS's metric): each term's gradient norm on phi, and the
+# batch means of the learned distance, its target and the policy or reward distance.
+DIAGNOSTIC_TAGS = {
+    DBC: {
+        *(f"grad_norms/{t}" for t in ("rl_loss", "bisim_loss", "transition_loss", "reward_loss")),
+        *(f"metric/{t}" for t in ("learned_distance", "target", "reward_distance")),
+        "metric/embedding_std",
+    },
+    DEEPS: {
+        *(f"grad_norms/{t}" for t in ("rl_loss", "deeps_loss", "transition_loss")),
+        *(f"metric/{t}" for t in ("learned_distance", "target", "policy_distance")),
+        "metric/embedding_std",
+    },
+}
 SCRIPT_TAGS = {
     SAC: set(),
-    DBC: {"losses/bisim_loss", "losses/transition_loss", "losses/reward_loss"},
-    DEEPS: {"losses/deeps_loss", "losses/transition_loss", "charts/policy_distance"},
+    DBC: {"losses/bisim_loss", "losses/transition_loss", "losses/reward_loss"}
+    | DIAGNOSTIC_TAGS[DBC],
+    DEEPS: {"losses/deeps_loss", "losses/transition_loss"} | DIAGNOSTIC_TAGS[DEEPS],
 }
 SCRIPT_LOSSES = {
     SAC: {"qf1_loss", "qf2_loss", "actor_loss", "alpha_loss"},
@@ -138,7 +153,10 @@ def test_tensorboard_scalars(tiny_runs, config):
     burst_logs = [LEARNING_STARTS] * (LEARNING_STARTS // LOG_FREQUENCY)
     later_logs = list(range(LEARNING_STARTS + LOG_FREQUENCY, TOTAL_STEPS + 1, LOG_FREQUENCY))
     for tag in expected - {"charts/episodic_return", "charts/episodic_length"}:
-        if tag.startswith("losses/") or tag in {"charts/SPS", "charts/latent_norm"}:
+        if tag.startswith(("losses/", "grad_norms/", "metric/")) or tag in {
+            "charts/SPS",
+            "charts/latent_norm",
+        }:
             assert [s for s, _ in scalars[tag]] == burst_logs + later_logs, tag
             assert all(math.isfinite(v) for _, v in scalars[tag]), tag
     assert [s for s, _ in scalars["eval/episodic_return"]] == [EVAL_FREQUENCY, TOTAL_STEPS]
@@ -158,11 +176,58 @@ def test_tensorboard_scalars(tiny_runs, config):
         values = [v for _, v in scalars["charts/intrinsic_reward"]]
         assert values and all(0.0 <= v <= 0.2 + 1e-7 for v in values)
     if script == DEEPS:
-        assert all(0.0 <= v <= 2.0 for _, v in scalars["charts/policy_distance"])
+        assert all(0.0 <= v <= 2.0 for _, v in scalars["metric/policy_distance"])
     if flag_value(config, "--latent-constraint") == "normalize":
         radius = BALL_RADIUS[script]
         assert all(v <= radius * (1 + 1e-5) for _, v in scalars["charts/latent_norm"])
     assert "hyperparameters/text_summary" in read_tensor_tags(run.path)
+
+
+@pytest.mark.parametrize("config", ["dbc-none-ir", "deeps-projection"])
+def test_summary_diagnostics_are_second_half_medians(tiny_runs, config):
+    """summary.json's diagnostics are the medians of the logged values after half the steps."""
+    script = CONFIGS[config][0]
+    run = tiny_runs(config, *SMOKE)
+    diagnostics = run.summary["diagnostics"]
+    assert set(diagnostics) == DIAGNOSTIC_TAGS[script]
+    for tag, value in diagnostics.items():
+        late = [v for step, v in run.scalars[tag] if step > TOTAL_STEPS / 2]
+        assert late and value == pytest.approx(float(np.median(late)), rel=1e-6), tag
+    assert all(v > 0 for k, v in diagnostics.items() if k.startswith("grad_norms/"))
+
+
+@pytest.mark.parametrize(
+    ("config", "flag", "term"),
+    [
+        ("dbc-none-ir", "--bisim-coef", "bisim_loss"),
+        ("deeps-projection", "--deeps-coef", "deeps_loss"),
+    ],
+)
+def test_grad_norms_are_of_the_weighted_terms(tiny_runs, config, flag, term):
+    """A metric weighted 0 pulls nothing on phi: its logged gradient norm is exactly 0 while its
+    loss is still computed and logged, and the other terms still pull."""
+    run = tiny_runs(config, flag, "0")
+    assert all(v == 0.0 for _, v in run.scalars[f"grad_norms/{term}"])
+    assert all(v > 0.0 for _, v in run.scalars["grad_norms/transition_loss"])
+    assert all(v > 0.0 for _, v in run.scalars["grad_norms/rl_loss"])
+    assert any(v > 0.0 for _, v in run.scalars[f"losses/{term}"])
+
+
+@pytest.mark.parametrize("module", [dbc_sac, deeps_sac])
+def test_encoder_grad_norms_match_separate_backward_passes(module):
+    torch.manual_seed(0)
+    encoder = module.Encoder(OBS_DIM, 50)
+    head = torch.nn.Linear(50, 1)
+    x = torch.randn(16, OBS_DIM)
+    h = encoder(x)
+    terms = {"a": head(h).pow(2).mean(), "b": 3.0 * h.abs().mean(), "free": head.bias.sum()}
+    norms = module.encoder_grad_norms(terms, encoder)
+    for name in ("a", "b"):
+        encoder.zero_grad()
+        terms[name].backward(retain_graph=True)
+        expected = torch.cat([p.grad.flatten() for p in encoder.parameters()]).pow(2).sum().sqrt()
+        torch.testing.assert_close(norms[name], expected)
+    assert norms["free"].item() == 0.0  # a term that does not reach the encoder
 
 
 @pytest.mark.parametrize("config", CONFIGS)

@@ -433,6 +433,63 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
             tp.lerp_(p, tau)
 
 
+def critic_losses(
+    data: dict[str, torch.Tensor],
+    encoder: Encoder,
+    qf1: QNetwork,
+    qf2: QNetwork,
+    encoder_target: Encoder,
+    qf1_target: QNetwork,
+    qf2_target: QNetwork,
+    actor: Actor,
+    alpha: torch.Tensor,
+    gamma: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """SAC's critic loss (SPEC 3): MSE of each Q-head to the soft target, with no gradient in
+        y = r + gamma * (1 - done) * (min_k Q_k'(phi'(s'), a') - alpha * log pi(a'|s')),
+    a' ~ pi(.|phi(s')) on the online encoder, Q_k' and phi' the target copies. Time-limit ends
+    are stored with done = 0, so y bootstraps through them. Returns the two head losses,
+    Q_1(phi(s), a) and phi(s) (both with gradient).
+    """
+    with torch.no_grad():
+        # Next action from the actor on the online phi(s'); target heads read the target encoder.
+        next_actions, next_log_pi, _ = actor.get_action(encoder(data["next_obs"]))
+        next_h_target = encoder_target(data["next_obs"])
+        qf1_next_target = qf1_target(next_h_target, next_actions)
+        qf2_next_target = qf2_target(next_h_target, next_actions)
+        min_qf_next_target = torch.min(qf1_next_target, qf2_next_target) - alpha * next_log_pi
+        next_q_value = data["rewards"] + (1 - data["dones"]) * gamma * min_qf_next_target
+    h = encoder(data["obs"])
+    qf1_a_values = qf1(h, data["actions"])
+    qf2_a_values = qf2(h, data["actions"])
+    qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
+    qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+    return qf1_loss, qf2_loss, qf1_a_values, h
+
+
+def actor_and_alpha_losses(
+    obs: torch.Tensor,
+    encoder: Encoder,
+    actor: Actor,
+    qf1: QNetwork,
+    qf2: QNetwork,
+    alpha: torch.Tensor,
+    log_alpha: torch.Tensor,
+    target_entropy: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """SAC's actor and temperature losses (SPEC 3), a ~ pi(.|phi(s)) reparameterized:
+    actor: mean(alpha * log pi(a|s) - min_k Q_k(phi(s), a)), phi(s) without gradient;
+    alpha: mean(-exp(log_alpha) * (log pi(a|s) + target_entropy)), log pi without gradient.
+    """
+    with torch.no_grad():
+        h_actor = encoder(obs)  # the actor's input carries no gradient
+    pi, log_pi, _ = actor.get_action(h_actor)
+    min_qf_pi = torch.min(qf1(h_actor, pi), qf2(h_actor, pi))
+    actor_loss = (alpha * log_pi - min_qf_pi).mean()
+    alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+    return actor_loss, alpha_loss
+
+
 def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
     """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
     values = {name: float(value.detach()) for name, value in losses.items()}
@@ -591,24 +648,18 @@ if __name__ == "__main__":
                 num_updates += 1
                 log_now = num_updates % args.log_frequency == 0
                 data = rb.sample(args.batch_size)
-                with torch.no_grad():
-                    # Next action from the actor on the online phi(s'); target heads read the target encoder.
-                    next_actions, next_log_pi, _ = actor.get_action(encoder(data["next_obs"]))
-                    next_h_target = encoder_target(data["next_obs"])
-                    qf1_next_target = qf1_target(next_h_target, next_actions)
-                    qf2_next_target = qf2_target(next_h_target, next_actions)
-                    min_qf_next_target = (
-                        torch.min(qf1_next_target, qf2_next_target) - alpha * next_log_pi
-                    )
-                    next_q_value = (
-                        data["rewards"] + (1 - data["dones"]) * args.gamma * min_qf_next_target
-                    )
-
-                h = encoder(data["obs"])
-                qf1_a_values = qf1(h, data["actions"])
-                qf2_a_values = qf2(h, data["actions"])
-                qf1_loss = F.mse_loss(qf1_a_values, next_q_value)
-                qf2_loss = F.mse_loss(qf2_a_values, next_q_value)
+                qf1_loss, qf2_loss, qf1_a_values, h = critic_losses(
+                    data,
+                    encoder,
+                    qf1,
+                    qf2,
+                    encoder_target,
+                    qf1_target,
+                    qf2_target,
+                    actor,
+                    alpha,
+                    args.gamma,
+                )
                 qf_loss = qf1_loss + qf2_loss
                 if log_now:  # diagnostics: what each loss term pulls on phi
                     grad_norms = encoder_grad_norms({"rl_loss": qf_loss}, encoder)
@@ -636,16 +687,13 @@ if __name__ == "__main__":
                 decoder_optimizer.step()
 
                 if num_updates % args.policy_frequency == 0:
-                    with torch.no_grad():
-                        h_actor = encoder(data["obs"])  # the actor's input carries no gradient
-                    pi, log_pi, _ = actor.get_action(h_actor)
-                    min_qf_pi = torch.min(qf1(h_actor, pi), qf2(h_actor, pi))
-                    actor_loss = (alpha * log_pi - min_qf_pi).mean()
+                    actor_loss, alpha_loss = actor_and_alpha_losses(
+                        data["obs"], encoder, actor, qf1, qf2, alpha, log_alpha, target_entropy
+                    )
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
                     actor_optimizer.step()
                     if args.autotune:
-                        alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
                         a_optimizer.zero_grad()
                         alpha_loss.backward()
                         a_optimizer.step()

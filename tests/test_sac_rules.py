@@ -13,12 +13,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import SAC, run_in_process
+from conftest import DBC, DEEPS, SAC, run_in_process
 
+import dbc_sac
+import deeps_sac
 import envs
 import sac_continuous_cartpole
 
-MODULES = {SAC: sac_continuous_cartpole}
+MODULES = {SAC: sac_continuous_cartpole, DBC: dbc_sac, DEEPS: deeps_sac}
 OBS, FEATURES, HIDDEN, ACTIONS, BATCH = 6, 5, 16, 2, 8
 ALPHA, GAMMA = 0.3, 0.9
 # The networks critic_losses reads, in its order.
@@ -184,8 +186,9 @@ def test_soft_update_is_polyak_averaging(script):
 # The scripts' loops: three updates replayed by hand from the same seed
 # ---------------------------------------------------------------------------------------------
 
-TINY = {"batch": 6, "features": 8, "hidden": 8, "steps": 3}
-LRS = {"q": 1e-2, "policy": 2e-2, "alpha": 3e-2}
+TINY = {"batch": 6, "features": 8, "hidden": 8, "steps": 3, "model": 8, "projection": 4}
+LRS = {"q": 1e-2, "policy": 2e-2, "alpha": 3e-2, "encoder": 4e-2, "decoder": 5e-2}
+REPR_COEF = 0.7  # --bisim-coef / --deeps-coef, not the default, so a dropped weight shows
 LOOP_ARGS = [
     *("--total-timesteps", "3", "--learning-starts", "3", "--batch-size", "6"),
     *("--feature-dim", "8", "--hidden-dim", "8", "--eval-episodes", "1", "--log-frequency", "1"),
@@ -193,11 +196,76 @@ LOOP_ARGS = [
     *("--init-alpha", "0.2", "--q-lr", "1e-2", "--policy-lr", "2e-2", "--alpha-lr", "3e-2"),
     *("--gamma", "0.8", "--noise", "0.5", "--no-progress-bar", "--run-name", "r"),
 ]
+METHOD_ARGS = {
+    SAC: [],
+    DBC: ["--transition-hidden-dim", "8", "--bisim-coef", str(REPR_COEF)],
+    DEEPS: [
+        "--transition-hidden-dim",
+        "8",
+        "--projection-dim",
+        "4",
+        "--deeps-coef",
+        str(REPR_COEF),
+    ],
+}
+for extra in (METHOD_ARGS[DBC], METHOD_ARGS[DEEPS]):
+    extra += ["--encoder-lr", "4e-2", "--decoder-lr", "5e-2"]
 
 
-def replay_updates(module, ns) -> dict:
+def huber(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x.abs() < 1, 0.5 * x**2, x.abs() - 0.5)
+
+
+def dbc_loss(nets, data, gamma: float, perm) -> torch.Tensor:
+    """SPEC 4: 0.5 bisim + model + reward, the bisimulation target without gradient."""
+    h = nets["encoder"](data["obs"])
+    with torch.no_grad():
+        next_h = nets["encoder"](data["next_obs"])
+    pred = nets["transition_model"](h, data["actions"])
+    r, fixed = data["rewards"], pred.detach()
+    target = huber(r - r[perm]) + gamma * huber(fixed - fixed[perm])
+    bisim = ((huber(h - h[perm]) - target) ** 2).mean()
+    model = 0.5 * ((pred - next_h) ** 2).mean()
+    reward = ((nets["reward_decoder"](pred) - r) ** 2).mean()
+    return REPR_COEF * bisim + model + reward
+
+
+def deeps_loss(nets, data, gamma: float, perm) -> torch.Tensor:
+    """SPEC 5: 0.5 DeePS + model; target (1 - gamma) D + gamma d(psi(h'_i), psi(h'_j)) with
+    h' = T(h, tanh mu(h)), D the mean |tanh mu_i - tanh mu_j|, all without gradient."""
+    h, psi, model = nets["encoder"](data["obs"]), nets["projection"], nets["transition_model"]
+    with torch.no_grad():
+        next_h = nets["encoder"](data["next_obs"])
+        action = torch.tanh(nets["actor"](h)[0])
+        policy_dist = (action - action[perm]).abs().mean(1)
+        next_z = psi(model(h, action))
+        target = (1 - gamma) * policy_dist + gamma * (next_z - next_z[perm]).abs().mean(1)
+    z = psi(h)
+    metric = (((z - z[perm]).abs().mean(1) - target) ** 2).mean()
+    return REPR_COEF * metric + 0.5 * ((model(h, data["actions"]) - next_h) ** 2).mean()
+
+
+# Per method: the networks built after the SAC ones (in the script's order), the parameters of
+# the representation optimizers (encoder side, model side), and the loss.
+METHODS = {
+    DBC: (("transition_model", "reward_decoder"), ("encoder",), ("transition_model", "reward_decoder"), dbc_loss),
+    DEEPS: (("transition_model", "projection"), ("encoder", "projection"), ("transition_model",), deeps_loss),
+}  # fmt: skip
+
+
+def method_networks(module, script: str, f: int, width: int) -> dict:
+    built = {
+        "transition_model": lambda: module.TransitionModel(f, 1, width),
+        "reward_decoder": lambda: module.RewardDecoder(f, width),
+        "projection": lambda: module.Projection(f, TINY["projection"]),
+    }
+    return {name: built[name]() for name in METHODS[script][0]} if script in METHODS else {}
+
+
+def replay_updates(module, script: str, ns) -> dict:
     """SPEC 3's schedule from the seed: networks built in the script's order, then for update
-    n = 1, 2, 3 on a batch drawn as the buffer draws it: a critic step (encoder and heads), an
+    n = 1, 2, 3 on a batch drawn as the buffer draws it: a critic step (encoder and heads), the
+    method's representation step (its own two optimizers, pairs from a random permutation), an
     actor and alpha step when n % 2 == 0, and a Polyak step of tau 0.3 when n % 3 == 0."""
     args, rb = ns["args"], ns["rb"]
     obs_dim, f, hid = rb.obs.shape[1], TINY["features"], TINY["hidden"]
@@ -212,10 +280,17 @@ def replay_updates(module, ns) -> dict:
     nets["qf1_target"], nets["qf2_target"] = module.QNetwork(f, 1, hid), module.QNetwork(f, 1, hid)
     for name in ("encoder", "qf1", "qf2"):
         nets[f"{name}_target"].load_state_dict(nets[name].state_dict())
+    nets.update(method_networks(module, script, f, TINY["model"]))
     log_alpha = torch.tensor([math.log(0.2)], requires_grad=True)
     q_opt = torch.optim.Adam(parameters(nets, "encoder", "qf1", "qf2"), lr=LRS["q"])
     actor_opt = torch.optim.Adam(nets["actor"].parameters(), lr=LRS["policy"])
     alpha_opt = torch.optim.Adam([log_alpha], lr=LRS["alpha"])
+    if script in METHODS:
+        _, encoder_side, model_side, representation_loss = METHODS[script]
+        repr_opts = (
+            torch.optim.Adam(parameters(nets, *encoder_side), lr=LRS["encoder"]),
+            torch.optim.Adam(parameters(nets, *model_side), lr=LRS["decoder"]),
+        )
     rng = np.random.default_rng(args.seed)
     for n in range(1, TINY["steps"] + 1):
         idx = rng.integers(0, TINY["steps"], size=TINY["batch"])
@@ -233,6 +308,13 @@ def replay_updates(module, ns) -> dict:
         q_opt.zero_grad()
         loss.backward()
         q_opt.step()
+        if script in METHODS:
+            loss = representation_loss(nets, data, args.gamma, torch.randperm(TINY["batch"]))
+            for opt in repr_opts:
+                opt.zero_grad()
+            loss.backward()
+            for opt in repr_opts:
+                opt.step()
         if n % 2 == 0:
             with torch.no_grad():
                 h = nets["encoder"](data["obs"])
@@ -256,9 +338,10 @@ def replay_updates(module, ns) -> dict:
 @by_script()
 def test_three_updates_of_the_loop_match_the_schedule(script, tmp_path):
     module = MODULES[script]
-    ns = run_in_process(script, [*LOOP_ARGS, "--run-dir", str(tmp_path)])
+    argv = [*LOOP_ARGS, *METHOD_ARGS[script], "--run-dir", str(tmp_path)]
+    ns = run_in_process(script, argv)
     assert ns["num_updates"] == 3 and ns["target_entropy"] == -1.0
-    expected = replay_updates(module, ns)
+    expected = replay_updates(module, script, ns)
     torch.testing.assert_close(ns["log_alpha"], expected.pop("log_alpha"))
     for name, net in expected.items():
         for (key, got), want in zip(ns[name].state_dict().items(), net.state_dict().values()):
@@ -272,8 +355,8 @@ def optimizer_params(optimizer) -> set[int]:
 @by_script()
 def test_optimizers_frequencies_and_learning_rate_decay(script, tmp_path):
     """1,000 steps, so the rates decay once (every 1,000 environment steps): each optimizer
-    holds its networks' parameters, the critic steps at every update, the actor and alpha every
-    3rd, and every rate is its flag's value times 0.5."""
+    holds its networks' parameters, the critic and representation steps run at every update,
+    the actor and alpha every 3rd, and every rate is its flag's value times 0.5."""
     argv = [
         *("--total-timesteps", "1000", "--learning-starts", "10", "--batch-size", "4"),
         *("--feature-dim", "4", "--hidden-dim", "4", "--eval-episodes", "1"),
@@ -281,18 +364,23 @@ def test_optimizers_frequencies_and_learning_rate_decay(script, tmp_path):
         *("--lr-decay", "0.5", "--q-lr", "1e-3", "--policy-lr", "2e-3", "--alpha-lr", "3e-3"),
         *("--no-progress-bar", "--run-name", "r", "--run-dir", str(tmp_path)),
     ]
+    if script in METHODS:
+        argv += ["--transition-hidden-dim", "4", "--encoder-lr", "4e-3", "--decoder-lr", "5e-3"]
     ns = run_in_process(script, argv)
-    critic = [*ns["encoder"].parameters(), *ns["qf1"].parameters(), *ns["qf2"].parameters()]
-    steps = {"q_optimizer": 1000, "actor_optimizer": 333, "a_optimizer": 333}
     owned = {
-        "q_optimizer": critic,
-        "actor_optimizer": list(ns["actor"].parameters()),
-        "a_optimizer": [ns["log_alpha"]],
+        "q_optimizer": (parameters(ns, "encoder", "qf1", "qf2"), 1000, 1e-3),
+        "actor_optimizer": (parameters(ns, "actor"), 333, 2e-3),
+        "a_optimizer": ([ns["log_alpha"]], 333, 3e-3),
     }
-    for name, lr in (("q_optimizer", 1e-3), ("actor_optimizer", 2e-3), ("a_optimizer", 3e-3)):
+    if script in METHODS:
+        _, encoder_side, model_side, _ = METHODS[script]
+        owned["encoder_optimizer"] = (parameters(ns, *encoder_side), 1000, 4e-3)
+        owned["decoder_optimizer"] = (parameters(ns, *model_side), 1000, 5e-3)
+    assert len(ns["optimizers"]) == len(owned)
+    for name, (params, steps, lr) in owned.items():
         optimizer = ns[name]
-        assert optimizer_params(optimizer) == {id(p) for p in owned[name]}, name
-        assert {float(optimizer.state[p]["step"]) for p in owned[name]} == {steps[name]}, name
+        assert optimizer_params(optimizer) == {id(p) for p in params}, name
+        assert {float(optimizer.state[p]["step"]) for p in params} == {steps}, name
         assert [g["lr"] for g in optimizer.param_groups] == [pytest.approx(0.5 * lr)], name
 
 

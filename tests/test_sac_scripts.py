@@ -178,6 +178,8 @@ def test_tensorboard_scalars(tiny_runs, config):
     if flag_value(config, "--latent-constraint") == "normalize":
         radius = BALL_RADIUS[script]
         assert all(v <= radius * (1 + 1e-5) for _, v in scalars["charts/latent_norm"])
+        assert run.namespace["encoder"].max_norm == pytest.approx(radius)
+        assert run.namespace["transition_model"].max_norm == pytest.approx(radius)
     assert "hyperparameters/text_summary" in read_tensor_tags(run.path)
 
 

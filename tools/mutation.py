@@ -28,13 +28,24 @@ from pathlib import Path
 from typing import Optional
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-SAC_FAMILY = ("sac_continuous_cartpole.py",)
-PPO_FAMILY = ("ppo_crossing.py", "rapid_ppo.py")
+SAC_FAMILY = ("sac_continuous_cartpole.py", "dbc_sac.py", "deeps_sac.py")
+PPO_FAMILY = ("ppo_crossing.py", "rapid_ppo.py", "dbc_ppo_crossing.py", "deeps_ppo_crossing.py")
 
 # The tests each script's mutants run: its cases of the rule tests (ids name the script) and
 # the unit tests of its method.
 TESTS = {
     "sac_continuous_cartpole.py": ["tests/test_sac_rules.py", "-k", "sac_continuous_cartpole"],
+    **{
+        script: [
+            "tests/test_sac_rules.py",
+            f"tests/test_{name}.py",
+            "tests/test_sac_scripts.py::test_replay_buffer_transitions",
+            "tests/test_sac_scripts.py::test_tensorboard_scalars",
+            "-k",
+            name.split("_")[0],
+        ]
+        for script, name in (("dbc_sac.py", "dbc_sac"), ("deeps_sac.py", "deeps_sac"))
+    },
     **{
         script: [
             "tests/test_ppo_rules.py",
@@ -180,8 +191,8 @@ SAC_RULES = [
     ("lr-decay-period", "global_step % 1000 == 0 and", "global_step % 500 == 0 and"),
     (
         "lr-decay-skips-alpha",
-        "optimizers = [q_optimizer, actor_optimizer, a_optimizer]",
-        "optimizers = [q_optimizer, actor_optimizer]",
+        "optimizers = [q_optimizer, actor_optimizer, a_optimizer",
+        "optimizers = [q_optimizer, actor_optimizer",
     ),
     (
         "time-limit-is-terminal",
@@ -303,8 +314,167 @@ RAPID_RULES = [
     ),
 ]
 
+# DBC and DeePS on SAC (SPEC 4 and 5): the representation step. The same sign/detach rules of
+# the forward model in both; the target and its terms in each.
+MODEL_RULES = [
+    (
+        "model-target-with-gradient",
+        '    with torch.no_grad():\n        next_h = encoder(data["next_obs"])',
+        '    if True:\n        next_h = encoder(data["next_obs"])',
+    ),
+    (
+        "model-loss-half",
+        '"transition_loss": 0.5 * (pred_next_h - next_h)',
+        '"transition_loss": (pred_next_h - next_h)',
+    ),
+    (
+        "model-loss-stops-encoder",
+        'pred_next_h = transition_model(h, data["actions"])',
+        'pred_next_h = transition_model(h.detach(), data["actions"])',
+    ),
+    ("encoder-not-stepped", "encoder_optimizer.step()", "pass"),
+    (
+        "ball-always-rescales",
+        "x * torch.clamp(radius / norm.clamp_min(1e-12), max=1.0)",
+        "x * (radius / norm.clamp_min(1e-12))",
+    ),
+    ("intrinsic-no-cap", "return coef * error.clamp(max=cap)", "return coef * error"),
+    ("intrinsic-no-half", "error = 0.5 * (transition_model", "error = (transition_model"),
+    (
+        "intrinsic-not-stored",
+        "stored_reward, episode_intrinsic = reward + bonus,",
+        "stored_reward, episode_intrinsic = reward,",
+    ),
+]
+DBC_RULES = [
+    (
+        "bisim-target-no-reward",
+        "return reward_dist + gamma * transition_dist",
+        "return gamma * transition_dist",
+    ),
+    (
+        "bisim-target-no-gamma",
+        "return reward_dist + gamma * transition_dist",
+        "return reward_dist + transition_dist",
+    ),
+    (
+        "bisim-target-l1-rewards",
+        'F.smooth_l1_loss(rewards, rewards[perm], reduction="none")',
+        "(rewards - rewards[perm]).abs()",
+    ),
+    (
+        "bisim-target-unpaired",
+        "F.smooth_l1_loss(pred_next_h, pred_next_h[perm]",
+        "F.smooth_l1_loss(pred_next_h, pred_next_h.flip(0)",
+    ),
+    (
+        "bisim-loss-abs",
+        "(z_dist - target.detach()).pow(2).mean()",
+        "(z_dist - target.detach()).abs().mean()",
+    ),
+    (
+        "bisim-loss-l1-latents",
+        'z_dist = F.smooth_l1_loss(h, h[perm], reduction="none")',
+        "z_dist = (h - h[perm]).abs()",
+    ),
+    (
+        "bisim-loss-target-detach",
+        "(z_dist - target.detach())",
+        "(z_dist - target)",
+        "the target is also built under torch.no_grad() in representation_losses",
+    ),
+    (
+        "bisim-target-with-gradient",
+        "    with torch.no_grad():\n        target = bisimulation_target(",
+        "    if True:\n        target = bisimulation_target(",
+        "bisimulation_loss also detaches the target",
+    ),
+    ("reward-decoder-reads-h", "reward_decoder(pred_next_h)", "reward_decoder(h)"),
+    (
+        "bisim-coef-dropped",
+        'args.bisim_coef * repr_losses["bisim_loss"]',
+        'repr_losses["bisim_loss"]',
+    ),
+    (
+        "reward-loss-dropped",
+        '"reward_loss": repr_losses["reward_loss"],',
+        '"reward_loss": 0 * repr_losses["reward_loss"],',
+    ),
+    (
+        "decoder-without-reward-decoder",
+        "[*transition_model.parameters(), *reward_decoder.parameters()], lr=args.decoder_lr",
+        "[*transition_model.parameters()], lr=args.decoder_lr",
+    ),
+    ("ball-radius", "max_norm = 0.5 / (1 - args.gamma)", "max_norm = 1.0 / (1 - args.gamma)"),
+]
+DEEPS_RULES = [
+    (
+        "target-dbc-weights",
+        "return (1 - gamma) * policy_dist + gamma *",
+        "return policy_dist + gamma *",
+    ),
+    (
+        "target-no-gamma",
+        "policy_dist + gamma * latent_distance(policy_next_z",
+        "policy_dist + latent_distance(policy_next_z",
+    ),
+    (
+        "target-unpaired-next",
+        "latent_distance(policy_next_z, policy_next_z[perm])",
+        "latent_distance(policy_next_z, policy_next_z)",
+    ),
+    (
+        "policy-distance-unpaired",
+        "policy_distance(mean, mean[perm])",
+        "policy_distance(mean, mean)",
+    ),
+    (
+        "policy-distance-untanhed",
+        "(torch.tanh(mean_i) - torch.tanh(mean_j)).abs()",
+        "(mean_i - mean_j).abs()",
+    ),
+    (
+        "next-state-buffer-action",
+        "projection(transition_model(h, torch.tanh(mean)))",
+        'projection(transition_model(h, data["actions"]))',
+    ),
+    (
+        "next-state-unsquashed-action",
+        "projection(transition_model(h, torch.tanh(mean)))",
+        "projection(transition_model(h, mean))",
+    ),
+    (
+        "latent-distance-sum",
+        "return (u - v).abs().mean(dim=-1)",
+        "return (u - v).abs().sum(dim=-1)",
+    ),
+    ("deeps-loss-abs", "- target.detach()).pow(2).mean()", "- target.detach()).abs().mean()"),
+    (
+        "deeps-loss-target-detach",
+        "- target.detach()).pow(2).mean()",
+        "- target).pow(2).mean()",
+        "the target is also built under torch.no_grad() in representation_losses",
+    ),
+    ("metric-stops-encoder", "z = projection(h)", "z = projection(h.detach())"),
+    (
+        "deeps-coef-dropped",
+        'args.deeps_coef * repr_losses["deeps_loss"]',
+        'repr_losses["deeps_loss"]',
+    ),
+    (
+        "projection-not-trained",
+        "[*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr",
+        "[*encoder.parameters()], lr=args.encoder_lr",
+    ),
+    ("projection-no-layernorm", "nn.LayerNorm(projection_dim),", "nn.Identity(),"),
+    ("ball-radius", "max_norm = math.sqrt(args.feature_dim)", "max_norm = 0.5 / (1 - args.gamma)"),
+]
+
 MUTANTS: list[Mutant] = [
     *(Mutant(script, *rule) for script in SAC_FAMILY for rule in SAC_RULES),
+    *(Mutant(script, *rule) for script in SAC_FAMILY[1:] for rule in MODEL_RULES),
+    *(Mutant("dbc_sac.py", *rule) for rule in DBC_RULES),
+    *(Mutant("deeps_sac.py", *rule) for rule in DEEPS_RULES),
     *(Mutant(script, *rule) for script in PPO_FAMILY for rule in PPO_RULES),
     *(Mutant(script, *rule) for script in ("rapid_ppo.py",) for rule in RAPID_RULES),
 ]

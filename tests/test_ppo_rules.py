@@ -12,16 +12,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from _crossing_helpers import NUM_ACTIONS, PPO, RAPID, CycleEnv
+from _crossing_helpers import DBC, DEEPS, NUM_ACTIONS, PPO, RAPID, CycleEnv
 from conftest import run_in_process
 
+import dbc_ppo_crossing
+import deeps_ppo_crossing
 import envs
 import ppo_crossing
 import rapid_ppo
 
 torch.set_num_threads(1)
 
-MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo}
+MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
 OBS, HIDDEN, BATCH = 6, 16, 64
 
 
@@ -128,6 +130,7 @@ def hand_gae(rewards, values, ends, next_value, gamma, lam):
 
 def clip_gradients(params, max_norm: float) -> float:
     """Scales all gradients by min(1, max_norm / (total L2 norm + 1e-6)); returns the norm."""
+    params = [p for p in params if p.grad is not None]  # psi before DeePS's switch
     total = math.sqrt(sum(float((p.grad**2).sum()) for p in params))
     with torch.no_grad():
         for p in params:
@@ -135,27 +138,92 @@ def clip_gradients(params, max_norm: float) -> float:
     return total
 
 
-def replay_iteration(module, ns) -> tuple[torch.nn.Module, list[float]]:
-    """The agent from the seed, then SPEC 6's update of the stored rollout: GAE, 2 epochs of 2
-    shuffled minibatches (np.random, seeded), each step clipped to norm 0.1, one Adam (eps 1e-5);
-    then, for RAPID, 2 imitation steps per finished episode on rows drawn from the buffer."""
+def huber(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x.abs() < 1, 0.5 * x**2, x.abs() - 0.5)
+
+
+def dbc_terms(agent, nets, mb, args, perm, aggregating=False) -> torch.Tensor:
+    """SPEC 8 (section 4's losses on the minibatch): bisimulation (Huber form, target without
+    gradient), forward model to phi(s') without gradient, reward decoder on T's output."""
+    h = agent.encoder(mb["obs"])
+    with torch.no_grad():
+        next_h = agent.encoder(mb["next_obs"])
+    pred, r = nets["transition_model"](h, mb["actions"]), mb["env_rewards"]
+    fixed = pred.detach()
+    target = huber(r - r[perm])[:, None] + args.gamma * huber(fixed - fixed[perm])
+    bisim = ((huber(h - h[perm]) - target) ** 2).mean()
+    model = 0.5 * ((pred - next_h) ** 2).mean()
+    reward = ((nets["reward_decoder"](pred)[:, 0] - r) ** 2).mean()
+    return args.bisim_coef * bisim + args.transition_coef * model + args.reward_coef * reward
+
+
+def deeps_terms(agent, nets, mb, args, perm, aggregating) -> torch.Tensor:
+    """SPEC 9: the forward model always; once aggregating, the DeePS loss with target
+    (1 - gamma) TV(pi_i, pi_j) + gamma sum_ab pi_i(a) pi_j(b) d(psi(T(h_i, a)), psi(T(h_j, b)))."""
+    h, model, psi = agent.encoder(mb["obs"]), nets["transition_model"], nets["projection"]
+    with torch.no_grad():
+        next_h = agent.encoder(mb["next_obs"])
+    loss = args.transition_coef * 0.5 * ((model(h, mb["actions"]) - next_h) ** 2).mean()
+    if aggregating:
+        with torch.no_grad():
+            pi = torch.softmax(agent.actor(h), dim=-1)
+            every = [torch.full((len(h),), a, dtype=torch.long) for a in range(NUM_ACTIONS)]
+            next_z = torch.stack([psi(model(h, a)) for a in every], dim=1)  # (B, A, K)
+            pairs = (next_z[:, :, None] - next_z[perm][:, None, :]).abs().mean(-1)  # (B, A, A)
+            w = (pi[:, :, None] * pi[perm][:, None, :] * pairs).sum(dim=(1, 2))
+            tv = 0.5 * (pi - pi[perm]).abs().sum(dim=1)
+            target = (1 - args.gamma) * tv + args.gamma * w
+        z = psi(h)
+        loss = loss + args.deeps_coef * (((z - z[perm]).abs().mean(1) - target) ** 2).mean()
+    return loss
+
+
+# Per script: the networks built after the agent (in the script's order) and the loss terms
+# added to PPO's on each minibatch.
+METHODS = {
+    DBC: (("transition_model", "reward_decoder"), dbc_terms),
+    DEEPS: (("transition_model", "projection"), deeps_terms),
+}
+
+
+def method_networks(module, script: str, args) -> dict:
+    built = {
+        "transition_model": lambda: module.TransitionModel(args.hidden_dim, NUM_ACTIONS, 8),
+        "reward_decoder": lambda: module.RewardDecoder(args.hidden_dim, 8),
+        "projection": lambda: module.Projection(args.hidden_dim, args.projection_dim),
+    }
+    return {name: built[name]() for name in METHODS[script][0]} if script in METHODS else {}
+
+
+def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
+    """The networks from the seed, the rollout's draws (one uniform per sampled action, checked
+    against the stored actions), then SPEC 6's update of the stored rollout: GAE, 2 epochs of 2
+    shuffled minibatches (np.random, seeded), the method's terms (pairs from torch.randperm),
+    each step clipped to norm 0.1 over every trained parameter, one Adam (eps 1e-5); then, for
+    RAPID and DeePS before its switch, 2 imitation steps per finished episode on rows drawn
+    from the buffer with its own generator, unclipped."""
     args = ns["args"]
     torch.manual_seed(args.seed)
     agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.hidden_dim)
+    nets = method_networks(module, script, args)
     obs, actions = ns["obs"][:, 0], ns["actions"][:, 0]
     with torch.no_grad():  # the replica collected this rollout
         torch.testing.assert_close(agent.get_value(obs)[:, 0], ns["values"][:, 0])
         log_pi = torch.log_softmax(agent.actor(agent.encoder(obs)), dim=-1)
-        torch.testing.assert_close(
-            log_pi[torch.arange(len(actions)), actions], ns["logprobs"][:, 0]
-        )
+        rows = torch.arange(len(actions))
+        torch.testing.assert_close(log_pi[rows, actions], ns["logprobs"][:, 0])
+        cdf = log_pi.exp().cumsum(dim=-1)
+        uniform = torch.cat([torch.rand(1, 1) for _ in range(len(actions))]) * cdf[:, -1:]
+        assert torch.equal((cdf < uniform).sum(dim=-1), actions)
         next_value = agent.get_value(ns["next_obs"])[:, 0]
     values = ns["values"][:, 0]
     advantages = hand_gae(
         ns["rewards"][:, 0], values, ns["episode_ends"][:, 0], next_value[0], args.gamma, 0.95
     )
     returns = advantages + values
-    optimizer = torch.optim.Adam(agent.parameters(), lr=LOOP["lr"], eps=1e-5)
+    params = [*agent.parameters(), *(p for net in nets.values() for p in net.parameters())]
+    optimizer = torch.optim.Adam(params, lr=LOOP["lr"], eps=1e-5)
+    aggregating = getattr(args, "aggregation_start", math.inf) == 0
     np.random.seed(args.seed)
     order, norms, size = np.arange(LOOP["steps"]), [], LOOP["steps"] // LOOP["minibatches"]
     for _ in range(LOOP["epochs"]):
@@ -164,11 +232,21 @@ def replay_iteration(module, ns) -> tuple[torch.nn.Module, list[float]]:
             i = torch.as_tensor(order[start : start + size])
             mb = (obs[i], actions[i], ns["logprobs"][i, 0], advantages[i], returns[i], values[i])
             loss, _, _ = hand_ppo_loss(agent, *mb, args)
+            if script in METHODS:
+                stored = {
+                    "obs": obs[i],
+                    "actions": actions[i],
+                    "next_obs": ns["next_obs_buf"][i, 0],
+                }
+                if script == DBC:
+                    stored["env_rewards"] = ns["env_rewards"][i, 0]
+                perm = torch.randperm(size)
+                loss = loss + METHODS[script][1](agent, nets, stored, args, perm, aggregating)
             optimizer.zero_grad()
             loss.backward()
-            norms.append(clip_gradients(list(agent.parameters()), LOOP["max_grad_norm"]))
+            norms.append(clip_gradients(params, LOOP["max_grad_norm"]))
             optimizer.step()
-    if module is rapid_ppo:
+    if script in (RAPID, DEEPS) and not aggregating:
         buffer = ns["ranking_buffer"]
         rng = np.random.default_rng(args.seed)
         for _ in range(RANKING["imitation_steps"] * buffer.num_episodes):
@@ -179,13 +257,30 @@ def replay_iteration(module, ns) -> tuple[torch.nn.Module, list[float]]:
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-    return agent, norms
+    return {"agent": agent, **nets}, norms
 
 
-@by_script()
-def test_one_iteration_of_the_loop_matches_the_update(script, tmp_path, monkeypatch):
+# (script, extra flags): DeePS once before its switch (RAPID's imitation) and once after it.
+LOOP_CONFIGS = {
+    "ppo_crossing": (PPO, []),
+    "rapid_ppo": (RAPID, []),
+    "dbc_ppo_crossing": (
+        DBC,
+        ["--bisim-coef", "0.7", "--transition-coef", "0.6", "--reward-coef", "0.4"],
+    ),
+    "deeps_ppo_crossing-ranking": (DEEPS, ["--transition-coef", "0.6"]),
+    "deeps_ppo_crossing-aggregating": (
+        DEEPS,
+        ["--aggregation-start", "0", "--transition-coef", "0.6", "--deeps-coef", "0.8"],
+    ),
+}
+
+
+@pytest.mark.parametrize("config", LOOP_CONFIGS)
+def test_one_iteration_of_the_loop_matches_the_update(config, tmp_path, monkeypatch):
     """On 5-step episodes truncated by a time limit (reward 0.75, bootstrapped), so the rollout
-    holds 12 episode ends and RAPID imitates 12 finished episodes."""
+    holds 12 episode ends and RAPID (and DeePS before its switch) imitates 12 episodes."""
+    script, extra = LOOP_CONFIGS[config]
     monkeypatch.setattr(
         envs, "make_crossing", lambda layouts=envs.TRAIN_LAYOUTS: CycleEnv(5, 0.75, "truncated")
     )
@@ -193,15 +288,18 @@ def test_one_iteration_of_the_loop_matches_the_update(script, tmp_path, monkeypa
         *("--total-timesteps", "64", "--num-steps", "64", "--num-minibatches", "2"),
         *("--update-epochs", "2", "--learning-rate", "0.01", "--max-grad-norm", "0.1"),
         *("--eval-frequency", "64", "--eval-episodes-per-layout", "1", "--no-progress-bar"),
-        *("--run-dir", str(tmp_path), "--run-name", "r"),
+        *("--run-dir", str(tmp_path), "--run-name", "r", *extra),
     ]
-    if script == RAPID:
+    if script in (RAPID, DEEPS):
         argv += ["--imitation-steps", "2", "--imitation-batch-size", "16"]
+    if script in METHODS:
+        argv += ["--transition-hidden-dim", "8"]
     ns = run_in_process(script, argv)
-    agent, norms = replay_iteration(MODULES[script], ns)
+    nets, norms = replay_iteration(MODULES[script], script, ns)
     assert ns["episode_ends"].sum() == 12
     assert min(norms) > LOOP["max_grad_norm"]  # every step is clipped
-    if script == RAPID:
-        assert ns["ranking_buffer"].num_episodes == 12
-    for (key, got), want in zip(ns["agent"].state_dict().items(), agent.state_dict().values()):
-        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6, msg=key)
+    if script in (RAPID, DEEPS):  # DeePS ranks no episode after its switch
+        assert ns["ranking_buffer"].num_episodes == (0 if config.endswith("aggregating") else 12)
+    for name, net in nets.items():
+        for (key, got), want in zip(ns[name].state_dict().items(), net.state_dict().values()):
+            torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-6, msg=f"{name}.{key}")

@@ -51,12 +51,16 @@ TESTS = {
             "tests/test_ppo_rules.py",
             "tests/test_crossing_units.py",
             "tests/test_crossing_scripts.py::test_rewards_bootstrap_only_true_truncations",
+            "tests/test_crossing_scripts.py::test_stored_next_observations_are_final_at_ends",
+            "tests/test_crossing_scripts.py::test_ranking_buffer_rows_are_the_episodes_steps",
             "-k",
             keyword,
         ]
         for script, keyword in (
             ("ppo_crossing.py", "ppo_crossing and not dbc and not deeps"),
             ("rapid_ppo.py", "rapid_ppo"),
+            ("dbc_ppo_crossing.py", "dbc"),
+            ("deeps_ppo_crossing.py", "deeps"),
         )
     },
 }
@@ -346,7 +350,8 @@ MODEL_RULES = [
         "stored_reward, episode_intrinsic = reward,",
     ),
 ]
-DBC_RULES = [
+# DBC's target and loss, the same functions in dbc_sac.py and dbc_ppo_crossing.py.
+BISIM_RULES = [
     (
         "bisim-target-no-reward",
         "return reward_dist + gamma * transition_dist",
@@ -389,6 +394,8 @@ DBC_RULES = [
         "    if True:\n        target = bisimulation_target(",
         "bisimulation_loss also detaches the target",
     ),
+]
+DBC_RULES = [
     ("reward-decoder-reads-h", "reward_decoder(pred_next_h)", "reward_decoder(h)"),
     (
         "bisim-coef-dropped",
@@ -470,13 +477,146 @@ DEEPS_RULES = [
     ("ball-radius", "max_norm = math.sqrt(args.feature_dim)", "max_norm = 0.5 / (1 - args.gamma)"),
 ]
 
+# The crossing siblings' own representation terms (SPEC 8 and 9).
+CROSSING_MODEL_RULES = [
+    (
+        "model-target-with-gradient",
+        "with torch.no_grad():\n                    next_h = agent.encoder(b_next_obs",
+        "if True:\n                    next_h = agent.encoder(b_next_obs",
+    ),
+    (
+        "model-loss-half",
+        '"transition_loss": 0.5 * (pred_next_h - next_h)',
+        '"transition_loss": (pred_next_h - next_h)',
+    ),
+    (
+        "model-loss-stops-encoder",
+        "pred_next_h = transition_model(h, actions)",
+        "pred_next_h = transition_model(h.detach(), actions)",
+    ),
+    (
+        "transition-coef-dropped",
+        'args.transition_coef * repr_losses["transition_loss"]',
+        'repr_losses["transition_loss"]',
+    ),
+    (
+        "next-obs-not-final",
+        'real_next_obs[ended] = np.stack(infos["final_obs"][ended])',
+        "real_next_obs[ended] = real_next_obs[ended]",
+    ),
+]
+DBC_PPO_RULES = [
+    ("reward-decoder-reads-h", "reward_decoder(pred_next_h)", "reward_decoder(h)"),
+    (
+        "bisim-coef-dropped",
+        'args.bisim_coef * repr_losses["bisim_loss"]',
+        'repr_losses["bisim_loss"]',
+    ),
+    (
+        "reward-coef-dropped",
+        'args.reward_coef * repr_losses["reward_loss"]',
+        'repr_losses["reward_loss"]',
+    ),
+    ("bisim-reads-bootstrapped-rewards", "b_env_rewards[mb_inds],", "b_returns[mb_inds],"),
+    (
+        "optimizer-without-reward-decoder",
+        "params = [*agent.parameters(), *transition_model.parameters(), *reward_decoder.parameters()]",
+        "params = [*agent.parameters(), *transition_model.parameters()]",
+    ),
+]
+DEEPS_PPO_RULES = [
+    (
+        "target-dbc-weights",
+        "return (1 - gamma) * policy_dist + gamma * next_dist",
+        "return policy_dist + gamma * next_dist",
+    ),
+    (
+        "target-no-gamma",
+        "return (1 - gamma) * policy_dist + gamma * next_dist",
+        "return (1 - gamma) * policy_dist + next_dist",
+    ),
+    (
+        "tv-no-half",
+        "return 0.5 * (probs_i - probs_j).abs().sum(dim=-1)",
+        "return (probs_i - probs_j).abs().sum(dim=-1)",
+    ),
+    (
+        "tv-unpaired",
+        "policy_dist = total_variation(probs, probs[perm])",
+        "policy_dist = total_variation(probs, probs)",
+    ),
+    (
+        "w-unpaired",
+        "expected_next_distance(probs, probs[perm], next_z, next_z[perm])",
+        "expected_next_distance(probs, probs[perm], next_z, next_z)",
+    ),
+    (
+        "w-one-policy",
+        "expected_next_distance(probs, probs[perm], next_z, next_z[perm])",
+        "expected_next_distance(probs, probs, next_z, next_z[perm])",
+    ),
+    ("w-pairing-transposed", '"ba,bc,bac->b"', '"ba,bc,bca->b"'),
+    (
+        "latent-distance-sum",
+        "return (u - v).abs().mean(dim=-1)",
+        "return (u - v).abs().sum(dim=-1)",
+    ),
+    ("deeps-loss-abs", "- target.detach()).pow(2).mean()", "- target.detach()).abs().mean()"),
+    (
+        "deeps-loss-target-detach",
+        "- target.detach()).pow(2).mean()",
+        "- target).pow(2).mean()",
+        "the target is also built under torch.no_grad() in representation_losses",
+    ),
+    (
+        "deeps-target-with-gradient",
+        "        with torch.no_grad():\n            target = deeps_target(",
+        "        if True:\n            target = deeps_target(",
+        "deeps_loss also detaches the target",
+    ),
+    ("metric-stops-encoder", "z = projection(h)", "z = projection(h.detach())"),
+    (
+        "deeps-coef-dropped",
+        'args.deeps_coef * repr_losses["deeps_loss"]',
+        'repr_losses["deeps_loss"]',
+    ),
+    ("projection-no-layernorm", "nn.LayerNorm(projection_dim),", "nn.Identity(),"),
+    (
+        "optimizer-without-projection",
+        "params = [*agent.parameters(), *transition_model.parameters(), *projection.parameters()]",
+        "params = [*agent.parameters(), *transition_model.parameters()]",
+    ),
+    (
+        "switch-late",
+        "aggregating = global_step >= args.aggregation_start",
+        "aggregating = global_step > args.aggregation_start",
+    ),
+    (
+        "ranking-after-switch",
+        "                if not aggregating:\n                    ranking_buffer.insert(",
+        "                if True:\n                    ranking_buffer.insert(",
+    ),
+]
+
 MUTANTS: list[Mutant] = [
     *(Mutant(script, *rule) for script in SAC_FAMILY for rule in SAC_RULES),
     *(Mutant(script, *rule) for script in SAC_FAMILY[1:] for rule in MODEL_RULES),
+    *(
+        Mutant(script, *rule)
+        for script in ("dbc_sac.py", "dbc_ppo_crossing.py")
+        for rule in BISIM_RULES
+    ),
     *(Mutant("dbc_sac.py", *rule) for rule in DBC_RULES),
     *(Mutant("deeps_sac.py", *rule) for rule in DEEPS_RULES),
     *(Mutant(script, *rule) for script in PPO_FAMILY for rule in PPO_RULES),
-    *(Mutant(script, *rule) for script in ("rapid_ppo.py",) for rule in RAPID_RULES),
+    *(
+        Mutant(script, *rule)
+        for script in ("rapid_ppo.py", "deeps_ppo_crossing.py")
+        for rule in RAPID_RULES
+    ),
+    *(Mutant(script, *rule) for script in PPO_FAMILY[2:] for rule in CROSSING_MODEL_RULES),
+    *(Mutant("dbc_ppo_crossing.py", *rule) for rule in DBC_PPO_RULES),
+    *(Mutant("deeps_ppo_crossing.py", *rule) for rule in DEEPS_PPO_RULES),
 ]
 
 

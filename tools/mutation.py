@@ -416,12 +416,12 @@ DBC_RULES = [
 ]
 DEEPS_RULES = [
     (
-        "target-dbc-weights",
+        "metric-target-dbc-weights",
         "return (1 - gamma) * policy_dist + gamma *",
         "return policy_dist + gamma *",
     ),
     (
-        "target-no-gamma",
+        "metric-target-no-gamma",
         "policy_dist + gamma * latent_distance(policy_next_z",
         "policy_dist + latent_distance(policy_next_z",
     ),
@@ -526,12 +526,12 @@ DBC_PPO_RULES = [
 ]
 DEEPS_PPO_RULES = [
     (
-        "target-dbc-weights",
+        "metric-target-dbc-weights",
         "return (1 - gamma) * policy_dist + gamma * next_dist",
         "return policy_dist + gamma * next_dist",
     ),
     (
-        "target-no-gamma",
+        "metric-target-no-gamma",
         "return (1 - gamma) * policy_dist + gamma * next_dist",
         "return (1 - gamma) * policy_dist + next_dist",
     ),

@@ -118,7 +118,8 @@ RANKING = {"imitation_steps": 2, "imitation_batch": 16}
 
 
 def hand_gae(rewards, values, ends, next_value, gamma, lam):
-    """A_t = delta_t + gamma lam (1 - end_t) A_{t+1}, delta_t = r_t + gamma (1 - end_t) V_{t+1} - V_t."""
+    """A_t = delta_t + gamma lam (1 - end_t) A_{t+1},
+    delta_t = r_t + gamma (1 - end_t) V_{t+1} - V_t."""
     advantages, running = torch.zeros_like(rewards), torch.zeros_like(next_value)
     following = next_value
     for t in range(len(rewards) - 1, -1, -1):

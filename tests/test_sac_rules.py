@@ -248,9 +248,19 @@ def deeps_loss(nets, data, gamma: float, perm) -> torch.Tensor:
 # Per method: the networks built after the SAC ones (in the script's order), the parameters of
 # the representation optimizers (encoder side, model side), and the loss.
 METHODS = {
-    DBC: (("transition_model", "reward_decoder"), ("encoder",), ("transition_model", "reward_decoder"), dbc_loss),
-    DEEPS: (("transition_model", "projection"), ("encoder", "projection"), ("transition_model",), deeps_loss),
-}  # fmt: skip
+    DBC: (
+        ("transition_model", "reward_decoder"),
+        ("encoder",),
+        ("transition_model", "reward_decoder"),
+        dbc_loss,
+    ),
+    DEEPS: (
+        ("transition_model", "projection"),
+        ("encoder", "projection"),
+        ("transition_model",),
+        deeps_loss,
+    ),
+}
 
 
 def method_networks(module, script: str, f: int, width: int) -> dict:

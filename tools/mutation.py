@@ -688,7 +688,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             if not killed and m.equivalent:
                 verdict = "equivalent"
             print(
-                f"[{i}/{len(mutants)}] {verdict:10} {m.script:28} {m.name} ({time.time() - t0:.0f} s)"
+                f"[{i}/{len(mutants)}] {verdict:10} {m.script:28} {m.name}"
+                f" ({time.time() - t0:.0f} s)"
             )
             if killed:
                 print(f"    {detail}")

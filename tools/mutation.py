@@ -631,6 +631,8 @@ def copy_repository(dest: Path) -> None:
 
 
 def run_tests(workdir: Path, script: str, timeout: int) -> tuple[int, str]:
+    """pytest's exit status on the script's tests in ``workdir`` (-1 on timeout) and the first
+    failing test (or the last line of pytest's output)."""
     command = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS[script]]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
     try:
@@ -638,9 +640,15 @@ def run_tests(workdir: Path, script: str, timeout: int) -> tuple[int, str]:
             command, cwd=workdir, env=env, capture_output=True, text=True, timeout=timeout
         )
     except subprocess.TimeoutExpired:
-        return -1, "timeout"
-    lines = [line for line in result.stdout.splitlines() if line.startswith("FAILED")]
-    return result.returncode, lines[0] if lines else result.stdout.strip().splitlines()[-1:]
+        return -1, f"timeout after {timeout} s"
+    lines = result.stdout.strip().splitlines() or [""]
+    failed = [line for line in lines if line.startswith(("FAILED", "ERROR"))]
+    return result.returncode, (failed or lines)[0 if failed else -1]
+
+
+# pytest's exit statuses: 1 a test failed, 2 interrupted (an import or collection error of the
+# mutant), -1 our timeout. Anything else (usage error, no test collected) is a broken setup.
+KILLED_CODES = (1, 2, -1)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -658,60 +666,48 @@ def main(argv: Optional[list[str]] = None) -> int:
     ]
     if args.list:
         for m in mutants:
-            print(
-                f"{m.script:28} {m.name}"
-                + (f"  (equivalent: {m.equivalent})" if m.equivalent else "")
-            )
+            reason = f"  (equivalent: {m.equivalent})" if m.equivalent else ""
+            print(f"{m.script:28} {m.name}{reason}")
         return 0
+    sources = {m.script: (REPO_ROOT / m.script).read_text() for m in mutants}
     for m in mutants:
-        count = (REPO_ROOT / m.script).read_text().count(m.old)
-        if count != 1:
+        if (count := sources[m.script].count(m.old)) != 1:
             print(f"error: {m.script} {m.name}: the text to mutate occurs {count} times")
             return 2
-    survived, unexpected, start = [], [], time.time()
+    verdicts: dict[str, list[Mutant]] = {"killed": [], "equivalent": [], "SURVIVED": []}
+    wrongly_equivalent, start = [], time.time()
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
         copy_repository(workdir)
-        for script in sorted({m.script for m in mutants}):
+        for script in sources:
             code, detail = run_tests(workdir, script, args.timeout)
             if code != 0:
-                print(f"error: the tests of {script} fail without a mutant: {detail}")
+                print(f"error: the tests of {script} do not pass unmutated ({code}): {detail}")
                 return 2
         for i, m in enumerate(mutants, 1):
-            original = (REPO_ROOT / m.script).read_text()
-            (workdir / m.script).write_text(original.replace(m.old, m.new))
+            (workdir / m.script).write_text(sources[m.script].replace(m.old, m.new))
             t0 = time.time()
             code, detail = run_tests(workdir, m.script, args.timeout)
-            (workdir / m.script).write_text(original)
+            (workdir / m.script).write_text(sources[m.script])
+            if code not in (0, *KILLED_CODES):
+                print(f"error: {m.script} {m.name}: pytest exited with {code}: {detail}")
+                return 2
             killed = code != 0
-            verdict = "killed" if killed else "SURVIVED"
-            if not killed and m.equivalent:
-                verdict = "equivalent"
-            print(
-                f"[{i}/{len(mutants)}] {verdict:10} {m.script:28} {m.name}"
-                f" ({time.time() - t0:.0f} s)"
-            )
+            verdict = "killed" if killed else "equivalent" if m.equivalent else "SURVIVED"
+            verdicts[verdict].append(m)
+            if killed and m.equivalent:
+                wrongly_equivalent.append(m)
+            elapsed = time.time() - t0
+            print(f"[{i}/{len(mutants)}] {verdict:10} {m.script:28} {m.name} ({elapsed:.0f} s)")
             if killed:
                 print(f"    {detail}")
-            if not killed and not m.equivalent:
-                survived.append(m)
-            if killed and m.equivalent:
-                unexpected.append(m)
-    killed_count = (
-        len(mutants)
-        - len(survived)
-        - sum(1 for m in mutants if m.equivalent and m not in unexpected)
-    )
-    print(
-        f"\n{len(mutants)} mutants: {killed_count} killed, "
-        f"{sum(1 for m in mutants if m.equivalent) - len(unexpected)} equivalent, "
-        f"{len(survived)} survived ({time.time() - start:.0f} s)"
-    )
-    for m in survived:
+    counts = ", ".join(f"{len(ms)} {verdict.lower()}" for verdict, ms in verdicts.items())
+    print(f"\n{len(mutants)} mutants: {counts} ({time.time() - start:.0f} s)")
+    for m in verdicts["SURVIVED"]:
         print(f"  survived: {m.script} {m.name}")
-    for m in unexpected:
+    for m in wrongly_equivalent:
         print(f"  marked equivalent but killed: {m.script} {m.name}")
-    return 1 if survived or unexpected else 0
+    return 1 if verdicts["SURVIVED"] or wrongly_equivalent else 0
 
 
 if __name__ == "__main__":

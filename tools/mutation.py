@@ -386,7 +386,6 @@ BISIM_RULES = [
         "bisim-loss-target-detach",
         "(z_dist - target.detach())",
         "(z_dist - target)",
-        "the target is also built under torch.no_grad() in representation_losses",
     ),
     (
         "bisim-target-with-gradient",
@@ -460,7 +459,6 @@ DEEPS_RULES = [
         "deeps-loss-target-detach",
         "- target.detach()).pow(2).mean()",
         "- target).pow(2).mean()",
-        "the target is also built under torch.no_grad() in representation_losses",
     ),
     ("metric-stops-encoder", "z = projection(h)", "z = projection(h.detach())"),
     (
@@ -566,7 +564,6 @@ DEEPS_PPO_RULES = [
         "deeps-loss-target-detach",
         "- target.detach()).pow(2).mean()",
         "- target).pow(2).mean()",
-        "the target is also built under torch.no_grad() in representation_losses",
     ),
     (
         "deeps-target-with-gradient",

@@ -38,7 +38,8 @@ TESTS = {
     **{
         script: [
             "tests/test_sac_rules.py",
-            f"tests/test_{name}.py",
+            "tests/test_dbc_sac.py",  # with -k, the cases of this script
+            "tests/test_deeps_sac.py",
             "tests/test_sac_scripts.py::test_replay_buffer_transitions",
             "tests/test_sac_scripts.py::test_tensorboard_scalars",
             "-k",

@@ -144,14 +144,15 @@ def test_intrinsic_reward_range_and_clip(module):
     torch.testing.assert_close(huge, torch.full((32,), 0.2), rtol=0, atol=1e-7)
 
 
-def test_intrinsic_reward_small_errors_are_not_clipped(nets):
-    encoder, transition_model, _ = nets
+@pytest.mark.parametrize("module", [dbc_sac, deeps_sac])
+def test_intrinsic_reward_small_errors_are_not_clipped(module):
+    encoder, transition_model = encoder_and_model(module)
     with torch.no_grad():
         transition_model.net[-1].weight.mul_(0.01)
         transition_model.net[-1].bias.zero_()
     data = make_batch(16)
     obs, next_obs, actions = 0.05 * data["obs"], 0.05 * data["next_obs"], data["actions"]
-    bonus = dbc_sac.intrinsic_reward(encoder, transition_model, obs, actions, next_obs)
+    bonus = module.intrinsic_reward(encoder, transition_model, obs, actions, next_obs)
     with torch.no_grad():
         error = (transition_model(encoder(obs), actions) - encoder(next_obs)).pow(2).mean(dim=1)
     expected = 2.0 * 0.5 * error

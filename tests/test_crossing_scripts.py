@@ -160,7 +160,7 @@ def test_summary_metrics(crossing_runs, config):
     assert metrics["final_test_return"] == run.summary["eval_curve"][-1][1]
     assert metrics["final_train_return"] == run.summary["train_curve"][-1][1]
     assert run.summary["args"]["total_timesteps"] == total
-    assert run.summary["sps"] > 0 and run.summary["wall_time"] > 0
+    assert run.summary["sps"] == pytest.approx(total / run.summary["wall_time"])
     assert run.summary["code_version"] == envs.code_version()  # the checkout the tests run in
 
 

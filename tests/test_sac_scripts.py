@@ -114,7 +114,7 @@ def test_summary_metrics(tiny_runs, config):
     assert math.isfinite(metrics["final_eval_return"])
     assert metrics["final_eval_return"] == summary["eval_curve"][-1][1]
     assert metrics["best_eval_return"] == max(v for _, v in summary["eval_curve"])
-    assert summary["sps"] > 0 and summary["wall_time"] > 0
+    assert summary["sps"] == pytest.approx(TOTAL_STEPS / summary["wall_time"])
     assert summary["code_version"] == envs.code_version()  # the checkout the tests run in
     for name in SCRIPT_LOSSES[script]:
         assert math.isfinite(metrics[f"final_{name}"]), name

@@ -60,8 +60,13 @@ TESTS = {
         for script, keyword in (
             ("ppo_crossing.py", "ppo_crossing and not dbc and not deeps"),
             ("rapid_ppo.py", "rapid_ppo"),
-            ("dbc_ppo_crossing.py", "dbc"),
-            ("deeps_ppo_crossing.py", "deeps"),
+            # the module-level unit tests of the method have no script in their ids
+            ("dbc_ppo_crossing.py", "dbc or bisimulation or reward_decoder"),
+            (
+                "deeps_ppo_crossing.py",
+                "deeps or total_variation or latent_distance or next_distance or projection"
+                " or next_latents",
+            ),
         )
     },
 }

@@ -264,19 +264,23 @@ def read_curve(run_path: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([e.step for e in events]), np.array([e.value for e in events])
 
 
+# tag -> (summary.json curve, its value column): where a curve is kept beside the event file.
 SUMMARY_CURVES = {
-    "eval/episodic_return": "eval_curve",
-    "eval/test_return": "eval_curve",
-    "charts/train_return": "train_curve",
+    "eval/episodic_return": ("eval_curve", 1),
+    "eval/test_return": ("eval_curve", 1),
+    "charts/train_return": ("train_curve", 1),
+    "eval/unseen_return": ("unseen_curve", 1),
+    "eval/unseen_return_greedy": ("unseen_curve", 2),
 }
 
 
 def run_curve(run: dict, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """A run's curve from its event file, or from summary.json (coarser) where none is left."""
     steps, values = read_curve(run["path"], tag)
-    if not len(steps) and run["summary"].get(SUMMARY_CURVES.get(tag)):
-        points = np.array(run["summary"][SUMMARY_CURVES[tag]], dtype=float)
-        steps, values = points[:, 0], points[:, 1]
+    key, column = SUMMARY_CURVES.get(tag, (None, 1))
+    if not len(steps) and run["summary"].get(key):
+        points = np.array(run["summary"][key], dtype=float)
+        steps, values = points[:, 0], points[:, column]
     return steps, values
 
 
@@ -286,6 +290,8 @@ def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
         return [
             ("Train", "final_train_return", "charts/train_return"),
             ("Test", "final_test_return", "eval/test_return"),
+            ("Unseen 32", "final_unseen_return", "eval/unseen_return"),
+            ("Unseen 32 greedy", "final_unseen_return_greedy", "eval/unseen_return_greedy"),
         ]
     return [("Return", "final_eval_return", "eval/episodic_return")]
 
@@ -301,7 +307,7 @@ def format_table(experiment: str, runs: list[dict]) -> str:
     for m in methods:
         for c, (_, metric, noise) in enumerate(columns):
             values = [
-                r["summary"]["metrics"][metric]
+                r["summary"]["metrics"].get(metric)  # None: a run from before the metric existed
                 for r in runs
                 if r["method"] == m and r["noise"] == noise
             ]
@@ -345,7 +351,9 @@ def format_iqm(experiment: str, runs: list[dict]) -> str:
             continue
         for label, metric, _ in metric_columns(experiment):
             by_task = [
-                np.array([r["summary"]["metrics"][metric] for r in mine if r["noise"] == n])
+                np.array(
+                    [r["summary"]["metrics"].get(metric, np.nan) for r in mine if r["noise"] == n]
+                )
                 for n in sorted({r["noise"] for r in mine}, key=lambda x: -1 if x is None else x)
             ]
             by_task = [t[np.isfinite(t)] for t in by_task]
@@ -416,6 +424,33 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     return fig
 
 
+PAPER_TEST_LAYOUTS = ("12", "13", "14")  # envs.TEST_LAYOUTS, as summary.json's keys
+
+
+def format_layout_success(runs: list[dict]) -> str:
+    """Success rate (return > 0) per unseen crossing layout and method at the end of the runs:
+    sampled actions (mean over episodes and seeds) / greedy (fraction of seeds)."""
+    runs = [r for r in runs if "unseen_layout_success" in r["summary"]]
+    methods = [m for m in METHODS["crossing"] if any(r["method"] == m for r in runs)]
+    if not methods:
+        return "No run has the unseen-layout evaluation."
+    layouts = list(runs[0]["summary"]["unseen_layout_success"])
+    lines = [
+        "| layout | " + " | ".join(METHODS["crossing"][m][0] for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for k in layouts:
+        cells = []
+        for m in methods:
+            mine = [r["summary"] for r in runs if r["method"] == m]
+            sampled = np.mean([s["unseen_layout_success"][k] for s in mine])
+            greedy = np.mean([s["unseen_layout_success_greedy"][k] for s in mine])
+            cells.append(f"{sampled:.2f} / {greedy:.2f}")
+        test = " (test)" if k in PAPER_TEST_LAYOUTS else ""
+        lines.append(f"| {k}{test} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
@@ -453,8 +488,10 @@ def write_report(
             f"{len(runs)} finished runs under `{Path(root) / experiment}`, "
             f"{'/'.join(map(str, steps))} environment steps each. Cells: mean (std) over seeds of "
             + (
-                "the mean return of the last 100 training episodes (Train) and of 30 test "
-                "episodes, 10 per unseen layout (Test)."
+                "the mean return of the last 100 training episodes (Train), of 30 test "
+                "episodes, 10 per test layout (Test, the paper's metric), and of the 32 layouts "
+                "outside training: 10 sampled episodes each (Unseen 32) and one with the most "
+                "likely action (Unseen 32 greedy); – where a run predates that evaluation."
                 if experiment == "crossing"
                 else "the final evaluation's mean return over 10 episodes (dense reward, max 200)."
             )
@@ -466,6 +503,16 @@ def write_report(
             format_code_versions(runs),
             f"![curves]({out_png.name})",
         ]
+        + (
+            [
+                "Success rate per layout outside training at the end of the runs (the 32 layouts "
+                "of `envs.ALL_UNSEEN_LAYOUTS`, named by their first reset seed), sampled actions "
+                "(10 episodes per layout, mean over seeds) / most likely action (fraction of seeds):",
+                format_layout_success(runs),
+            ]
+            if experiment == "crossing"
+            else []
+        )
     )
     out_md.write_text(text + "\n")
     print(f"wrote {out_md} and {out_png}")

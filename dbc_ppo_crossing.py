@@ -93,6 +93,10 @@ class Args:
     """evaluate on the test layouts every this many steps (and at the end)"""
     eval_episodes_per_layout: int = 10
     """test episodes per test layout, all run as one batched vector env"""
+    unseen_eval_frequency: int = 250_000
+    """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
+    unseen_episodes_per_layout: int = 10
+    """sampled-action episodes per unseen layout (one more takes the most likely action)"""
     diagnostics_frequency: int = 10
     """measure each loss term's gradient on the encoder every this many iterations"""
 
@@ -119,6 +123,8 @@ POSITIVE_ARGS = (
     "train_return_window",
     "eval_frequency",
     "eval_episodes_per_layout",
+    "unseen_eval_frequency",
+    "unseen_episodes_per_layout",
     "diagnostics_frequency",
     "transition_hidden_dim",
 )
@@ -234,8 +240,11 @@ def compute_gae(
 
 
 @torch.no_grad()
-def evaluate(agent: Agent, eval_envs: gym.vector.VectorEnv, seed: int, device) -> np.ndarray:
-    """Return of the first episode of each eval env, actions sampled from the policy.
+def evaluate(
+    agent: Agent, eval_envs: gym.vector.VectorEnv, seed: int, device, greedy: bool = False
+) -> np.ndarray:
+    """Return of the first episode of each eval env, actions sampled from the policy (or, if
+    greedy, its most likely action).
 
     Sampling uses its own generator, so evaluating leaves the training run's RNG untouched.
     """
@@ -245,8 +254,11 @@ def evaluate(agent: Agent, eval_envs: gym.vector.VectorEnv, seed: int, device) -
     running = np.ones(eval_envs.num_envs, dtype=bool)
     while running.any():
         logits = agent.actor(agent.encoder(torch.as_tensor(obs, device=device)))
-        cdf = logits.softmax(dim=-1).cumsum(dim=-1).cpu().numpy()
-        action = (cdf < rng.random((len(cdf), 1)) * cdf[:, -1:]).sum(axis=1)
+        if greedy:
+            action = logits.argmax(dim=-1).cpu().numpy()
+        else:
+            cdf = logits.softmax(dim=-1).cumsum(dim=-1).cpu().numpy()
+            action = (cdf < rng.random((len(cdf), 1)) * cdf[:, -1:]).sum(axis=1)
         obs, rewards, terminations, truncations, _ = eval_envs.step(action)
         returns += rewards * running
         running &= ~(terminations | truncations)
@@ -391,6 +403,12 @@ if __name__ == "__main__":
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
     test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes_per_layout)]
     eval_envs = make_vector_env(test_layouts)
+    # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
+    unseen = envs.ALL_UNSEEN_LAYOUTS
+    unseen_envs = make_vector_env(
+        [(k,) for k in unseen for _ in range(args.unseen_episodes_per_layout)]
+    )
+    greedy_envs = make_vector_env([(k,) for k in unseen])
     train_envs.action_space.seed(args.seed)
     obs_dim = train_envs.single_observation_space.shape[0]
     num_actions = train_envs.single_action_space.n
@@ -416,6 +434,7 @@ if __name__ == "__main__":
     env_rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
 
     global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
+    next_unseen_eval, unseen_history, unseen_time = args.unseen_eval_frequency, [], 0.0
     train_returns: deque[float] = deque(maxlen=args.train_return_window)
     eval_history, train_history, logged = [], [], {}
     diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
@@ -587,6 +606,16 @@ if __name__ == "__main__":
             writer.add_scalar("eval/test_return", last_test, global_step)
             writer.add_scalar("eval/test_return_std", float(test_returns.std()), global_step)
             progress.write(f"step {global_step}: train {train_return:.3f}, test {last_test:.3f}")
+        if global_step >= next_unseen_eval or iteration == num_iterations:
+            eval_start = time.time()
+            unseen_returns = evaluate(agent, unseen_envs, args.seed + 200_000 + global_step, device)
+            greedy_returns = evaluate(agent, greedy_envs, 0, device, greedy=True)
+            unseen_time += time.time() - eval_start
+            while next_unseen_eval <= global_step:
+                next_unseen_eval += args.unseen_eval_frequency
+            unseen_history.append([global_step, unseen_returns.mean(), greedy_returns.mean()])
+            writer.add_scalar("eval/unseen_return", unseen_returns.mean(), global_step)
+            writer.add_scalar("eval/unseen_return_greedy", greedy_returns.mean(), global_step)
         progress.update(batch_size)
         progress.set_postfix(
             SPS=int(global_step / (time.time() - start_time)),
@@ -612,21 +641,35 @@ if __name__ == "__main__":
             "final_train_return": float(np.mean(train_returns)) if train_returns else float("nan"),
             "final_test_return": last_test,
             "final_test_return_std": float(test_returns.std()),
+            "final_unseen_return": float(unseen_returns.mean()),
+            "final_unseen_return_greedy": float(greedy_returns.mean()),
             "num_episodes": num_episodes,
             **{f"final_{k}": v for k, v in logged.items()},
         },
         "diagnostics": envs.second_half_medians(diagnostics, global_step),
         "eval_curve": eval_history,
+        "unseen_curve": [[step, float(s), float(g)] for step, s, g in unseen_history],
+        # Success (return > 0) per unseen layout at the end: sampled-action rate, greedy 0 or 1.
+        "unseen_layout_success": {
+            str(k): float(r.mean())
+            for k, r in zip(unseen, (unseen_returns > 0).reshape(len(unseen), -1))
+        },
+        "unseen_layout_success_greedy": {
+            str(k): float(r > 0) for k, r in zip(unseen, greedy_returns)
+        },
         "train_curve": train_history,
         "wall_time": wall_time,
         "sps": global_step / wall_time,
         "eval_time": eval_time,
-        "train_sps": global_step / (wall_time - eval_time),
+        "unseen_eval_time": unseen_time,
+        "train_sps": global_step / (wall_time - eval_time - unseen_time),
     }
     with open(os.path.join(run_path, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
     train_envs.close()
     eval_envs.close()
+    unseen_envs.close()
+    greedy_envs.close()
     writer.close()
     print(
         f"final train {summary['metrics']['final_train_return']:.3f}, test {last_test:.3f}; "

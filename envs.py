@@ -158,6 +158,14 @@ CROSSING_ID = "MiniGrid-SimpleCrossingS9N1-v0"
 # A layout is fixed by the reset seed; seeds 10 and 11 repeat the layouts of 2 and 0.
 TRAIN_LAYOUTS: tuple[int, ...] = tuple(range(10))
 TEST_LAYOUTS: tuple[int, ...] = (12, 13, 14)
+# The environment has 42 distinct layouts (grid, agent start and direction) over reset seeds
+# 0-2999; these are the 32 outside training, each named by the first seed that makes it, the
+# paper's 3 test layouts among them. tests/test_envs.py derives them by enumeration.
+ALL_UNSEEN_LAYOUTS: tuple[int, ...] = (
+    *range(12, 20),
+    *(21, 23, 24, 25, 27, 29, 31, 32, 34, 36, 39, 44, 47, 54, 57, 75, 77, 82, 88, 92),
+    *(107, 113, 127, 163),
+)
 CROSSING_OBS_DIM = 7 * 7 * 3
 
 

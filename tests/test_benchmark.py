@@ -20,6 +20,7 @@ import tyro
 from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, run_tiny
 
 import benchmark
+import envs
 from benchmark import Job, build_grid, iqm, load_runs, run_grid, run_job, stratified_bootstrap_ci
 
 NOISES = (0.0, 0.1, 0.2, 0.5, 1.0)
@@ -714,3 +715,58 @@ def test_curves_fall_back_to_the_summary_without_event_files(tmp_path):
     steps, values = benchmark.run_curve(run, "charts/train_return")
     np.testing.assert_array_equal(values, [0.5])
     assert len(benchmark.run_curve({"path": tmp_path, "summary": {}}, "eval/test_return")[0]) == 0
+
+
+def crossing_summary(train, test, unseen=None) -> dict:
+    """A crossing summary.json; ``unseen`` = (sampled, greedy) per-layout success, or None for a
+    run from before the unseen-layout evaluation."""
+    metrics = {"final_train_return": train, "final_test_return": test}
+    summary = {"metrics": metrics, "sps": 100.0, "code_version": "abc", "args": {}}
+    summary["args"]["total_timesteps"] = 1000
+    summary["eval_curve"], summary["train_curve"] = [[1000, test]], [[1000, train]]
+    if unseen is not None:
+        sampled, greedy = unseen
+        layouts = [str(k) for k in envs.ALL_UNSEEN_LAYOUTS]
+        summary["unseen_layout_success"] = dict(zip(layouts, sampled))
+        summary["unseen_layout_success_greedy"] = dict(zip(layouts, greedy))
+        metrics["final_unseen_return"] = 0.5 * float(np.mean(sampled))
+        metrics["final_unseen_return_greedy"] = 0.5 * float(np.mean(greedy))
+        summary["unseen_curve"] = [[500, 0.1, 0.2], [1000, metrics["final_unseen_return"], 0.4]]
+    return summary
+
+
+def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
+    n = len(envs.ALL_UNSEEN_LAYOUTS)
+    rng = np.random.default_rng(0)
+    unseen = {
+        seed: (rng.random(n).round(1), rng.integers(0, 2, n).astype(float)) for seed in (1, 2)
+    }
+    root = tmp_path / "bench" / "crossing"
+    summaries = {
+        "deeps__seed1": crossing_summary(0.9, 0.3, unseen[1]),
+        "deeps__seed2": crossing_summary(0.8, 0.1, unseen[2]),
+        "ppo__seed1": crossing_summary(0.7, 0.2),  # no unseen evaluation
+    }
+    for name, summary in summaries.items():
+        (root / name).mkdir(parents=True)
+        (root / name / "summary.json").write_text(json.dumps(summary))
+    out = benchmark.write_report("crossing", root=str(tmp_path / "bench"), out_dir=str(tmp_path))
+    text = out.read_text()
+    assert "| method | Train | Test | Unseen 32 | Unseen 32 greedy | seeds | steps/s |" in text
+    sampled_means = [0.5 * unseen[s][0].mean() for s in (1, 2)]
+    assert (
+        table_row(text, "DeePS")[3]
+        == f"**{np.mean(sampled_means):.3f} ({np.std(sampled_means):.3f})**"
+    )
+    assert table_row(text, "PPO")[3:5] == ["–", "–"]
+    details = text[text.index("Success rate per layout") :]
+    assert table_row(details, "layout") == ["layout", "DeePS"]  # PPO's run has no such record
+    for i, k in enumerate(envs.ALL_UNSEEN_LAYOUTS):
+        label = f"{k} (test)" if k in envs.TEST_LAYOUTS else str(k)
+        sampled = (unseen[1][0][i] + unseen[2][0][i]) / 2
+        greedy = (unseen[1][1][i] + unseen[2][1][i]) / 2
+        assert table_row(details, label) == [label, f"{sampled:.2f} / {greedy:.2f}"]
+    run = {"path": tmp_path, "summary": summaries["deeps__seed1"]}
+    steps, values = benchmark.run_curve(run, "eval/unseen_return_greedy")
+    np.testing.assert_array_equal(steps, [500, 1000])
+    np.testing.assert_array_equal(values, [0.2, 0.4])

@@ -34,7 +34,7 @@ import rapid_ppo
 torch.set_num_threads(1)
 
 MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
-NUM_STEPS, EVAL_FREQUENCY, SWITCH = 64, 256, 512
+NUM_STEPS, EVAL_FREQUENCY, SWITCH, UNSEEN_EVAL_FREQUENCY = 64, 256, 512, 384
 BASE_ARGS = [
     "--num-steps",
     str(NUM_STEPS),
@@ -42,6 +42,10 @@ BASE_ARGS = [
     str(EVAL_FREQUENCY),
     "--eval-episodes-per-layout",
     "1",
+    "--unseen-eval-frequency",
+    str(UNSEEN_EVAL_FREQUENCY),
+    "--unseen-episodes-per-layout",
+    "2",
     "--no-progress-bar",
 ]
 RANKING_ARGS = ["--ranking-buffer-size", "200", "--imitation-batch-size", "16"]
@@ -285,6 +289,47 @@ def test_saved_model(crossing_runs, config):
         assert set(state) == set(live), name
         assert all(torch.equal(state[k], v) for k, v in live.items()), name
         NETWORK_BUILDERS[name](MODULES[script]).load_state_dict(state)
+
+
+def greedy_unseen_returns(agent) -> np.ndarray:
+    """One episode per unseen layout with the most likely action, stepped by hand."""
+    returns = []
+    for layout in envs.ALL_UNSEEN_LAYOUTS:
+        env = envs.make_crossing((layout,))
+        obs, _ = env.reset(seed=0)
+        total, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                logits = agent.actor(agent.encoder(torch.as_tensor(obs)[None]))
+            obs, reward, terminated, truncated, _ = env.step(int(logits.argmax()))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    return np.array(returns)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_unseen_layout_evaluation(crossing_runs, config):
+    """Every UNSEEN_EVAL_FREQUENCY steps and at the end: the 32 unseen layouts, sampled and greedy;
+    the greedy score is a hand rollout of the final agent, the per-layout success rates agree."""
+    script, total, _ = CONFIGS[config]
+    run = crossing_runs(config)
+    unseen_steps = [s for s in iteration_steps(total) if s % UNSEEN_EVAL_FREQUENCY < NUM_STEPS]
+    if unseen_steps[-1] != total:
+        unseen_steps.append(total)
+    for tag in ("eval/unseen_return", "eval/unseen_return_greedy"):
+        assert steps_of(run.scalars, tag) == unseen_steps, tag
+    assert [s for s, _, _ in run.summary["unseen_curve"]] == unseen_steps
+    metrics = run.summary["metrics"]
+    greedy = greedy_unseen_returns(run.namespace["agent"])
+    assert metrics["final_unseen_return_greedy"] == pytest.approx(greedy.mean(), abs=1e-6)
+    success_greedy = run.summary["unseen_layout_success_greedy"]
+    assert list(success_greedy) == [str(k) for k in envs.ALL_UNSEEN_LAYOUTS]
+    assert list(success_greedy.values()) == [float(r > 0) for r in greedy]
+    success = run.summary["unseen_layout_success"]
+    assert list(success) == list(success_greedy)
+    assert set(success.values()) <= {0.0, 0.5, 1.0}  # two sampled episodes per layout
+    assert (metrics["final_unseen_return"] > 0) == (max(success.values()) > 0)
+    assert 0 <= run.summary["unseen_eval_time"] < run.summary["wall_time"]
 
 
 def logged(run: Run) -> str:

@@ -456,6 +456,23 @@ def test_layout_constants():
     assert envs.TEST_LAYOUTS == (12, 13, 14)
 
 
+def test_all_unseen_layouts_are_every_layout_outside_training():
+    """Enumerating reset seeds 0-2999 gives 42 distinct layouts (grid, agent start, direction);
+    ALL_UNSEEN_LAYOUTS is each one outside training, named by its first seed, test layouts too."""
+    env = gym.make(envs.CROSSING_ID)
+    first_seed: dict[bytes, int] = {}
+    for seed in range(3000):
+        env.reset(seed=seed)
+        first_seed.setdefault(envs.layout_fingerprint(env), seed)
+    env.close()
+    assert len(first_seed) == 42
+    train_prints = {p for p, s in first_seed.items() if s in envs.TRAIN_LAYOUTS}
+    assert len(train_prints) == len(envs.TRAIN_LAYOUTS)
+    unseen = sorted(s for p, s in first_seed.items() if p not in train_prints)
+    assert envs.ALL_UNSEEN_LAYOUTS == tuple(unseen)
+    assert len(unseen) == 32 and set(envs.TEST_LAYOUTS) <= set(unseen)
+
+
 def test_all_thirteen_layouts_are_distinct(all_crossing_prints):
     assert sorted(all_crossing_prints) == sorted(ALL_LAYOUTS)
     assert len(set(all_crossing_prints.values())) == 13

@@ -15,6 +15,7 @@ Usage:
 `run` starts each script invocation of the grid on a pool of worker processes (one torch
 thread each), writes each run's output to `<root>/<experiment>/logs/<run>.log`, skips runs
 whose `summary.json` exists (an interrupted sweep resumes) and lists failed runs at the end.
+`run --launcher slurm` submits the same commands as one Slurm job array (docs/cluster.md).
 `report` reads the runs' summaries and TensorBoard event files and writes
 `results/<experiment>.md` (mean (std) table in the paper's layout, interquartile mean with a
 95% stratified-bootstrap interval) and `results/<experiment>.png` (curves, 95% CI bands).
@@ -24,12 +25,15 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -152,13 +156,14 @@ def build_grid(
     return jobs
 
 
-def run_job(job: Job, cwd: str) -> int:
-    """Runs one job with one torch thread, its output into its log file; returns the exit code.
+def run_job(job: Job, cwd: str, threads: int = 1) -> int:
+    """Runs one job with `threads` torch threads, its output into its log file; returns the exit
+    code.
 
     A command that cannot start returns 127 with the reason in its log (the sweep goes on).
     """
     job.log_path.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     with open(job.log_path, "w") as log:
         try:
             return subprocess.run(
@@ -188,6 +193,177 @@ def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
     for job, code in result["failed"]:
         print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
     return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Slurm launcher: one job array per grid through submitit. Each Slurm job runs one run's command
+# (the one `--dry-run` prints); `<root>/<experiment>/slurm/<run>.json` records its job id, so that
+# a run that is still queued or running is not submitted again.
+# ---------------------------------------------------------------------------------------------
+
+SLURM_POLL_SECONDS = 30  # how often `run --launcher slurm --wait` asks squeue
+
+# squeue states of a job that has finished (squeue shows them for a few minutes after the end);
+# every other state means the job is queued, running, or about to run again.
+SLURM_ENDED_STATES = {
+    "BOOT_FAIL",
+    "CANCELLED",
+    "COMPLETED",
+    "DEADLINE",
+    "FAILED",
+    "NODE_FAIL",
+    "OUT_OF_MEMORY",
+    "PREEMPTED",
+    "TIMEOUT",
+}
+
+
+def run_on_cluster(job: Job, cwd: str, threads: int) -> int:
+    """The body of one Slurm job: runs `job` from a clean run folder, raises if it failed.
+
+    A job that Slurm requeues (preemption, node failure) starts here again: the earlier
+    attempt's partial folder is removed first, so that no event files of two attempts mix.
+    """
+    job = replace(job, run_path=Path(cwd) / job.run_path, log_path=Path(cwd) / job.log_path)
+    if (job.run_path / "summary.json").exists():
+        return 0
+    shutil.rmtree(job.run_path, ignore_errors=True)
+    code = run_job(job, cwd, threads)
+    if code != 0 or not (job.run_path / "summary.json").exists():
+        # an exception marks the Slurm job FAILED and puts the message into its .err file
+        raise RuntimeError(f"{job.name} failed (exit {code}); log: {job.log_path}")
+    return code
+
+
+def squeue_states() -> dict[str, str]:
+    """Job id -> state of the user's jobs in the Slurm queue, one line per array task."""
+    out = subprocess.run(
+        ["squeue", "--me", "--array", "--noheader", "--format=%i %T"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return dict(line.split() for line in out.splitlines() if line.strip())
+
+
+def slurm_folder(job: Job) -> Path:
+    """`<root>/<experiment>/slurm/`: the grid's submission records and submitit's files."""
+    return job.run_path.parent / "slurm"
+
+
+def submission_path(job: Job) -> Path:
+    return slurm_folder(job) / f"{job.name}.json"
+
+
+def read_submission(job: Job) -> Optional[dict]:
+    path = submission_path(job)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def write_submission(job: Job, job_id: str) -> dict:
+    path = submission_path(job)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"job_id": job_id, "submitted": time.strftime("%Y-%m-%d %H:%M:%S")}
+    record["command"] = list(job.command)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+    return record
+
+
+def slurm_parameters(cmd: Run) -> dict:
+    """submitit's executor parameters from the `run --slurm-*` options."""
+    additional = {}
+    for item in cmd.slurm_additional:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--slurm-additional takes key=value items, got {item!r}")
+        additional[key] = value
+    parameters = {
+        "timeout_min": cmd.slurm_time,
+        "cpus_per_task": cmd.slurm_cpus_per_task,
+        "slurm_job_name": f"deeps-{cmd.experiment}",
+        "slurm_additional_parameters": additional,
+    }
+    if cmd.slurm_partition is not None:
+        parameters["slurm_partition"] = cmd.slurm_partition
+    if cmd.slurm_mem is not None:
+        parameters["slurm_mem"] = cmd.slurm_mem
+    if cmd.slurm_array_parallelism is not None:
+        parameters["slurm_array_parallelism"] = cmd.slurm_array_parallelism
+    return parameters
+
+
+def is_queued(record: Optional[dict], states: dict[str, str]) -> bool:
+    """Whether the job of a submission record is pending, running or requeued."""
+    return (
+        record is not None and states.get(record["job_id"], "COMPLETED") not in SLURM_ENDED_STATES
+    )
+
+
+def submit_grid(
+    jobs: list[Job],
+    executor,
+    threads: int = 1,
+    wait: bool = False,
+    queue_states: Callable[[], dict[str, str]] = squeue_states,
+    poll_seconds: float = 30.0,
+) -> dict[str, list]:
+    """Submits the runs that have no summary.json and are not queued or running already, as one
+    job array of `executor` (a submitit executor); with `wait`, waits for every queued run of
+    the grid to end and lists the failed ones with their log and Slurm job id."""
+    finished = [job for job in jobs if (job.run_path / "summary.json").exists()]
+    records = {job.name: read_submission(job) for job in jobs if job not in finished}
+    records = {name: record for name, record in records.items() if record}
+    states = queue_states() if records else {}  # nothing submitted before: no need for Slurm
+    queued = [job for job in jobs if is_queued(records.get(job.name), states)]
+    todo = [job for job in jobs if job not in finished and job not in queued]
+    result = {"skipped": finished, "queued": queued, "submitted": todo, "done": [], "failed": []}
+    print(
+        f"{len(jobs)} runs in the grid, {len(finished)} already finished, {len(queued)} queued "
+        f"or running, {len(todo)} to submit"
+    )
+    for job in todo:
+        if job.name in records:  # its job ended without a summary.json
+            print(f"resubmitting {job.name}: {failure_note(job, records[job.name])}")
+    if todo:
+        cwd = os.getcwd()
+        submitted = executor.map_array(
+            run_on_cluster, todo, [cwd] * len(todo), [threads] * len(todo)
+        )
+        for job, slurm_job in zip(todo, submitted):
+            records[job.name] = write_submission(job, slurm_job.job_id)
+        print(f"submitted {len(todo)} runs as Slurm job array {submitted[0].job_id.split('_')[0]}")
+    else:
+        print("nothing to submit")
+    if not wait:
+        return result
+    waiting = queued + todo
+    while any(is_queued(records[job.name], queue_states()) for job in waiting):
+        time.sleep(poll_seconds)
+    for job in waiting:
+        ok = (job.run_path / "summary.json").exists()
+        result["done" if ok else "failed"].append(job)
+    for job in result["failed"]:
+        print(f"FAILED {job.name}: {failure_note(job, records[job.name])}")
+    finished_now = len(finished) + len(result["done"])
+    print(f"{finished_now} of {len(jobs)} runs finished, {len(result['failed'])} failed")
+    return result
+
+
+def failure_note(job: Job, record: dict) -> str:
+    """Where to look: the run's log, and submitit's Slurm output (time limit, memory, ...)."""
+    slurm_err = slurm_folder(job) / "submitit" / f"{record['job_id']}_0_log.err"
+    return f"Slurm job {record['job_id']}; log: {job.log_path}; Slurm's stderr: {slurm_err}"
+
+
+def make_slurm_executor(folder: Path, parameters: dict, cluster: str = "slurm"):
+    """A submitit executor (its scripts and Slurm's output go into `folder`)."""
+    import submitit  # optional: pip install -e ".[cluster]"
+
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
+    executor.update_parameters(**parameters)
+    return executor
 
 
 # ---------------------------------------------------------------------------------------------
@@ -486,6 +662,22 @@ class Run:
     """first seed (to split seeds over machines)"""
     dry_run: bool = False
     """print the commands of the grid and exit"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: a pool of `workers` processes here; slurm: one Slurm job array (via submitit)"""
+    wait: bool = False
+    """slurm: wait for the jobs to end, then list the failed runs"""
+    slurm_partition: Optional[str] = None
+    """slurm: the partition (default: the cluster's default partition)"""
+    slurm_time: int = 1440
+    """slurm: time limit of each run's job, in minutes"""
+    slurm_cpus_per_task: int = 1
+    """slurm: CPUs of each run's job (its torch threads)"""
+    slurm_mem: Optional[str] = None
+    """slurm: memory of each run's job, e.g. 4G (default: the cluster's default)"""
+    slurm_array_parallelism: Optional[int] = None
+    """slurm: at most this many runs of the array at once (default: submitit's, 256)"""
+    slurm_additional: tuple[str, ...] = ()
+    """slurm: other sbatch options as key=value items, e.g. account=myproject qos=low"""
 
 
 @dataclass
@@ -585,6 +777,32 @@ def measure_speed(cmd: Speed) -> Path:
     return out
 
 
+def launch_on_slurm(cmd: Run, jobs: list[Job], argv: list[str]) -> int:
+    """`run --launcher slurm`: submits the grid; without --wait, says how to follow it."""
+    try:
+        parameters = slurm_parameters(cmd)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    executor = make_slurm_executor(slurm_folder(jobs[0]) / "submitit", parameters)
+    threads = cmd.slurm_cpus_per_task
+    result = submit_grid(jobs, executor, threads, cmd.wait, squeue_states, SLURM_POLL_SECONDS)
+    if cmd.wait:
+        return 1 if result["failed"] else 0
+    benchmark = ["python", os.path.relpath(PROJECT_DIR / "benchmark.py")]
+    wait = [*benchmark, *argv, "--wait"]
+    report = [*benchmark, "report", "--experiment", cmd.experiment, "--root", cmd.root]
+    if cmd.total_timesteps is not None:
+        report += ["--total-timesteps", str(cmd.total_timesteps)]
+    print(
+        f"progress: squeue -u $USER; logs: {jobs[0].log_path.parent}/\n"
+        f"wait for the jobs and list the failed runs (submits nothing while they are queued):\n"
+        f"  {shlex.join(wait)}\n"
+        f"then tabulate and plot:\n  {shlex.join(report)}"
+    )
+    return 0
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     cmd = tyro.extras.subcommand_cli_from_dict(
         {"run": Run, "report": Report, "speed": Speed}, args=argv
@@ -612,6 +830,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         for job in jobs:
             print(" ".join(["python", *job.command[1:]]))
         return 0
+    if cmd.launcher == "slurm":
+        return launch_on_slurm(cmd, jobs, argv if argv is not None else sys.argv[1:])
     result = run_grid(jobs, cmd.workers)
     return 1 if result["failed"] else 0
 

@@ -514,8 +514,10 @@ if __name__ == "__main__":
         "eval_time": eval_time,
         "train_sps": args.total_timesteps / (wall_time - eval_time),
     }
-    with open(os.path.join(run_path, "summary.json"), "w") as f:
+    # written whole, then renamed: a run killed here leaves no partial summary.json
+    with open(os.path.join(run_path, "summary.json.tmp"), "w") as f:
         json.dump(summary, f, indent=2)
+    os.replace(os.path.join(run_path, "summary.json.tmp"), os.path.join(run_path, "summary.json"))
     env.close()
     eval_envs.close()
     writer.close()

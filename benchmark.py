@@ -339,7 +339,10 @@ def submit_grid(
     if not wait:
         return result
     waiting = queued + todo
-    while any(is_queued(records[job.name], queue_states()) for job in waiting):
+    while True:
+        states = queue_states()  # one squeue call per poll, for the whole grid
+        if not any(is_queued(records[job.name], states) for job in waiting):
+            break
         time.sleep(poll_seconds)
     for job in waiting:
         ok = (job.run_path / "summary.json").exists()

@@ -17,8 +17,10 @@ thread each), writes each run's output to `<root>/<experiment>/logs/<run>.log`, 
 whose `summary.json` exists (an interrupted sweep resumes) and lists failed runs at the end.
 `run --launcher slurm` submits the same commands as one Slurm job array (docs/cluster.md).
 `report` reads the runs' summaries and TensorBoard event files and writes
-`results/<experiment>.md` (mean (std) table in the paper's layout, interquartile mean with a
-95% stratified-bootstrap interval) and `results/<experiment>.png` (curves, 95% CI bands).
+`results/<experiment>.md` (mean (std) table in the paper's layout; with rliable, interquartile
+mean and mean with 95% stratified-bootstrap intervals, the probability of improvement of DeePS
+over each method, and a verdict per paper claim), `results/<experiment>.png` (curves, 95% CI
+bands) and `results/<experiment>_profile.png` (performance profiles).
 """
 
 from __future__ import annotations
@@ -378,31 +380,97 @@ def make_slurm_executor(folder: Path, parameters: dict, cluster: str = "slurm"):
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics: interquartile mean with a stratified bootstrap (Agarwal et al. 2021, "Deep RL at
-# the edge of the statistical precipice"), on scipy's trimmed mean.
+# Statistics on rliable (Agarwal et al. 2021, "Deep RL at the edge of the statistical
+# precipice"): interquartile mean and mean with stratified-bootstrap intervals, probability of
+# improvement, performance profiles. A cell is the runs of one method at one setting (noise
+# level, or crossing's train / test column); the bootstrap resamples runs within each cell.
 # ---------------------------------------------------------------------------------------------
 
-
-def iqm(scores: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% of the scores."""
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(np.asarray(scores, dtype=float).ravel(), 0.25))
+BOOTSTRAP_REPS = 2000  # enough for stable 95% percentile intervals, and a report in seconds
+BOOTSTRAP_SEED = 0
+CARTPOLE_MAX_RETURN = 200.0
 
 
-def stratified_bootstrap_ci(
-    scores_by_task: list[np.ndarray], reps: int = 2000, confidence: float = 0.95, seed: int = 0
+def normalized(experiment: str, scores: np.ndarray) -> np.ndarray:
+    """Scores on [0, 1]: cart-pole returns over their maximum; crossing returns already are."""
+    return scores if experiment == "crossing" else scores / CARTPOLE_MAX_RETURN
+
+
+def stratified_bootstrap(
+    cells: list[np.ndarray],
+    statistic: Callable[..., np.ndarray],
+    reps: Optional[int] = None,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """statistic(*cells) (a 1-D array) and its 95% percentile interval, from rliable's bootstrap
+    that resamples each cell's runs independently (cells may hold different numbers of runs).
+
+    Returns (point, low, high); the statistic gets each cell as a (runs, 1) matrix, rliable's
+    (runs x tasks) layout. reps=None: BOOTSTRAP_REPS, read at each call (a test may lower it)."""
+    from rliable import library
+
+    matrices = [np.asarray(c, dtype=float).reshape(-1, 1) for c in cells]
+    # rliable draws its resamples from numpy's global generator (np.random.choice), whatever its
+    # random_state argument says; seeding it here makes the report reproducible.
+    saved_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        points, intervals = library.get_interval_estimates(
+            {"cells": matrices}, statistic, reps=reps or BOOTSTRAP_REPS
+        )
+    finally:
+        np.random.set_state(saved_state)
+    return points["cells"], intervals["cells"][0], intervals["cells"][1]
+
+
+def iqm_and_mean(cells: list[np.ndarray], **bootstrap) -> tuple[np.ndarray, np.ndarray]:
+    """IQM and mean of each cell and of all cells together, with 95% intervals.
+
+    Returns two (3, cells + 1) arrays, rows point / low / high: the IQMs and the means, the
+    last column over all cells (the IQM of the pooled runs, rliable's mean of the cells' means).
+    """
+    from rliable import metrics
+
+    def statistic(*matrices):
+        iqms = [metrics.aggregate_iqm(m) for m in matrices]
+        means = [metrics.aggregate_mean(m) for m in matrices]
+        pooled_iqm = metrics.aggregate_iqm(np.concatenate(matrices))
+        return np.array([*iqms, pooled_iqm, *means, np.mean(means)])
+
+    estimates = np.stack(stratified_bootstrap(cells, statistic, **bootstrap))
+    return estimates[:, : len(cells) + 1], estimates[:, len(cells) + 1 :]
+
+
+def probability_of_improvement(
+    x_tasks: list[np.ndarray], y_tasks: list[np.ndarray], **bootstrap
 ) -> tuple[float, float, float]:
-    """IQM over all tasks' runs and its percentile interval, resampling runs within each task."""
-    rng = np.random.default_rng(seed)
-    tasks = [np.asarray(s, dtype=float) for s in scores_by_task if len(s)]
-    point = iqm(np.concatenate(tasks))
-    samples = [
-        iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
-        for _ in range(reps)
-    ]
-    alpha = (1 - confidence) / 2
-    return point, float(np.quantile(samples, alpha)), float(np.quantile(samples, 1 - alpha))
+    """P(X > Y) + P(X = Y) / 2 for a run of X and a run of Y on the same task, averaged over
+    the tasks (rliable's probability_of_improvement, task by task so that the tasks may hold
+    different numbers of runs), and its 95% interval. Returns (point, low, high)."""
+    from rliable import metrics
+
+    def statistic(*matrices):
+        xs, ys = matrices[: len(x_tasks)], matrices[len(x_tasks) :]
+        return np.array(
+            [np.mean([metrics.probability_of_improvement(x, y) for x, y in zip(xs, ys)])]
+        )
+
+    point, low, high = stratified_bootstrap([*x_tasks, *y_tasks], statistic, **bootstrap)
+    return float(point[0]), float(low[0]), float(high[0])
+
+
+def performance_profile(
+    tasks: list[np.ndarray], taus: np.ndarray, **bootstrap
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fraction of runs with a score above each tau, each task weighted equally (rliable's score
+    distribution), and its 95% band. Returns (profile, low, high)."""
+
+    def statistic(*matrices):
+        # rliable's library.score_distributions, with numpy broadcasting over tau instead of
+        # its np.vectorize (a hundred times faster, inside every resample)
+        return np.mean([np.mean(m > taus, axis=0) for m in matrices], axis=0)
+
+    return stratified_bootstrap(tasks, statistic, **bootstrap)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -475,22 +543,35 @@ def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
     return [("Return", "final_eval_return", "eval/episodic_return")]
 
 
+def table_columns(experiment: str, runs: list[dict]) -> list[tuple[str, str, Optional[float]]]:
+    """(label, summary metric, noise level) of each column of the experiment's tables: one per
+    noise level that has runs, or crossing's train / test columns."""
+    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
+    if noises:
+        return [(f"sigma = {n}", "final_eval_return", n) for n in noises]
+    return [(label, metric, None) for label, metric, _ in metric_columns(experiment)]
+
+
+def final_scores(runs: list[dict], method: str, metric: str, noise: Optional[float]) -> np.ndarray:
+    """One cell's final scores, a value per run that has the metric (a run from before the
+    metric existed has none)."""
+    values = [
+        r["summary"]["metrics"].get(metric)
+        for r in runs
+        if r["method"] == method and r["noise"] == noise
+    ]
+    return np.array([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+
+
 def format_table(experiment: str, runs: list[dict]) -> str:
     """The paper's layout: one row per method, a column per noise level (or train/test)."""
     methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
-    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
-    columns = [(label, metric, None) for label, metric, _ in metric_columns(experiment)]
-    if noises:
-        columns = [(f"sigma = {n}", "final_eval_return", n) for n in noises]
-    cells: dict[tuple[str, int], np.ndarray] = {}
-    for m in methods:
-        for c, (_, metric, noise) in enumerate(columns):
-            values = [
-                r["summary"]["metrics"].get(metric)  # None: a run from before the metric existed
-                for r in runs
-                if r["method"] == m and r["noise"] == noise
-            ]
-            cells[m, c] = np.array([v for v in values if v is not None and np.isfinite(v)])
+    columns = table_columns(experiment, runs)
+    cells = {
+        (m, c): final_scores(runs, m, metric, noise)
+        for m in methods
+        for c, (_, metric, noise) in enumerate(columns)
+    }
     best = {
         c: max((cells[m, c].mean() for m in methods if len(cells[m, c])), default=None)
         for c in range(len(columns))
@@ -521,27 +602,330 @@ def format_table(experiment: str, runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def format_iqm(experiment: str, runs: list[dict]) -> str:
-    """IQM over runs (stratified over settings) with a 95% bootstrap interval, per method."""
-    lines = ["| method | metric | IQM | 95% CI | runs |", "|---|---|---|---|---|"]
+def format_interval(point: float, low: float, high: float, digits: int = 3) -> str:
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def format_statistics(experiment: str, runs: list[dict]) -> str:
+    """IQM and mean of the normalized final scores with 95% intervals, per method and column
+    (and over all noise levels), and the number of runs of each column."""
+    columns = table_columns(experiment, runs)
+    pooled = experiment != "crossing"  # noise levels are tasks to pool; train and test are not
+    labels = [label for label, _, _ in columns] + (["all sigma"] if pooled else [])
+    header = [
+        "| method | " + " | ".join(labels) + " | runs |",
+        "|---|" + "---|" * (len(labels) + 1),
+    ]
+    tables = {"IQM": list(header), "Mean": list(header)}
     for m in METHODS[experiment]:
-        mine = [r for r in runs if r["method"] == m]
-        if not mine:
+        scores = [
+            normalized(experiment, final_scores(runs, m, metric, n)) for _, metric, n in columns
+        ]
+        filled = [c for c, s in enumerate(scores) if len(s)]
+        if not filled:
             continue
-        for label, metric, _ in metric_columns(experiment):
-            by_task = [
-                np.array(
-                    [r["summary"]["metrics"].get(metric, np.nan) for r in mine if r["noise"] == n]
-                )
-                for n in sorted({r["noise"] for r in mine}, key=lambda x: -1 if x is None else x)
-            ]
-            by_task = [t[np.isfinite(t)] for t in by_task]
-            if not sum(len(t) for t in by_task):
-                continue
-            point, low, high = stratified_bootstrap_ci(by_task)
-            lines.append(
-                f"| {METHODS[experiment][m][0]} | {label} | {point:.3f} | [{low:.3f}, {high:.3f}] | {sum(len(t) for t in by_task)} |"
+        iqms, means = iqm_and_mean([scores[c] for c in filled])
+        counts = "/".join(str(len(s)) for s in scores)
+        for name, estimates in (("IQM", iqms), ("Mean", means)):
+            cells = ["–"] * len(labels)
+            for j, c in enumerate(filled):
+                cells[c] = format_interval(*estimates[:, j])
+            if pooled:
+                cells[-1] = format_interval(*estimates[:, -1])
+            tables[name].append(
+                f"| {METHODS[experiment][m][0]} | " + " | ".join(cells) + f" | {counts} |"
             )
+    return "\n\n".join(f"{name}:\n\n" + "\n".join(lines) for name, lines in tables.items())
+
+
+def improvement_scores(experiment: str) -> list[tuple[str, str]]:
+    """(label, summary metric) of the scores the probability of improvement compares."""
+    if experiment == "crossing":
+        return [("Test", "final_test_return"), ("Unseen 32", "final_unseen_return")]
+    return [("Return", "final_eval_return")]
+
+
+def format_improvement(experiment: str, runs: list[dict]) -> str:
+    """Probability of improvement of DeePS over each other method, with its 95% interval:
+    cart-pole over the noise levels where both have runs, crossing per score column."""
+    lines = [
+        "| X | score | tasks | runs of DeePS / X | P(DeePS > X) | 95% CI |",
+        "|---|---|---|---|---|---|",
+    ]
+    noises = sorted({r["noise"] for r in runs}, key=lambda n: -1.0 if n is None else n)
+    for m in METHODS[experiment]:
+        if m == "deeps":
+            continue
+        for label, metric in improvement_scores(experiment):
+            deeps = {n: final_scores(runs, "deeps", metric, n) for n in noises}
+            other = {n: final_scores(runs, m, metric, n) for n in noises}
+            tasks = [n for n in noises if len(deeps[n]) and len(other[n])]
+            if not tasks:
+                continue
+            x_tasks, y_tasks = [deeps[n] for n in tasks], [other[n] for n in tasks]
+            point, low, high = probability_of_improvement(x_tasks, y_tasks)
+            task_names = (
+                "test layouts" if tasks == [None] else "sigma " + ", ".join(map(str, tasks))
+            )
+            runs_xy = f"{sum(map(len, x_tasks))} / {sum(map(len, y_tasks))}"
+            lines.append(
+                f"| {METHODS[experiment][m][0]} | {label} | {task_names} | {runs_xy} | "
+                f"{point:.2f} | [{low:.2f}, {high:.2f}] |"
+            )
+    return (
+        "\n".join(lines) if len(lines) > 2 else "No setting has runs of DeePS and another method."
+    )
+
+
+def profile_settings(experiment: str, runs: list[dict]) -> tuple[str, dict[str, list]]:
+    """The score and, per method with runs, the settings of its performance profile: the noise
+    levels that every such method has runs at (each method's own where none is common), or
+    crossing's Test column."""
+    metric = "final_test_return" if experiment == "crossing" else "final_eval_return"
+    noises = {r["noise"] for r in runs}
+    levels = {
+        m: {n for n in noises if len(final_scores(runs, m, metric, n))} for m in METHODS[experiment]
+    }
+    levels = {m: own for m, own in levels.items() if own}
+    common = set.intersection(*levels.values()) if levels else set()
+    return metric, {m: sorted(common or own) for m, own in levels.items()}
+
+
+def plot_profile(experiment: str, runs: list[dict], out_png: Path):
+    """Performance profile: per method, the fraction of runs whose normalized final score
+    exceeds tau (each setting weighted equally), with a 95% stratified-bootstrap band.
+    Returns the (closed) figure, for inspection."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    metric, settings = profile_settings(experiment, runs)
+    taus = np.linspace(0.0, 1.0, 101)
+    profiles, bands, colors = {}, {}, {}
+    for i, m in enumerate(METHODS[experiment]):
+        if m not in settings:
+            continue
+        tasks = [normalized(experiment, final_scores(runs, m, metric, n)) for n in settings[m]]
+        label = METHODS[experiment][m][0]
+        profile, low, high = performance_profile(tasks, taus)
+        profiles[label], bands[label] = profile, (low, high)
+        colors[label] = f"C{i % 10}"  # the curves' color of the method
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_utils.plot_performance_profiles(
+        profiles,
+        taus,
+        performance_profile_cis=bands,
+        ax=ax,
+        colors=colors,
+        xlabel=r"normalized score $\tau$",
+        ylabel=r"fraction of runs with score $> \tau$",
+        labelsize="medium",
+        ticklabelsize="medium",
+    )
+    ax.set_title("test return" if experiment == "crossing" else "final evaluation return")
+    if profiles:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's claims (SPEC 10) and their verdicts
+# ---------------------------------------------------------------------------------------------
+
+OPTIMAL_RETURN = 190.0  # "optimal" cart-pole: 95% of the maximum 200, the learning check's bar
+# Fewer runs in a cell than the paper's smallest protocol (5, crossing) and the verdict is
+# inconclusive: a percentile-bootstrap interval lies within the range of the runs, and the range
+# of n runs covers their median with probability 1 - 2 * 0.5**n only (50% at 2, 75% at 3).
+MIN_RUNS_FOR_VERDICT = 5
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims and how the report measures it."""
+
+    text: str
+    """the claim, as the paper makes it"""
+    measured: str
+    """the effect measured, in words"""
+    effect: str
+    """how the effect is computed from the cells' means: a key of EFFECTS"""
+    methods: tuple[str, ...]
+    """the methods of the effect, its subject first"""
+    settings: Literal["zero", "noisy", "all", "zero and largest"]
+    """its noise levels (of those where all its methods have runs): sigma = 0, sigma > 0, all,
+    or sigma = 0 and the largest; "all" for crossing (one setting)"""
+    claimed: tuple[str, float]
+    """the claimed side of the effect, (">", 0.0), (">=", 190.0), ("<", 0.0), or ("=", value):
+    the claimed value itself"""
+    metric: str = "final_eval_return"
+    """the summary metric of its cells"""
+    paper: str = ""
+    """the paper's number, where it gives one"""
+
+
+# effect -> its value from the cells' means: one array per method of the claim (in the claim's
+# order), with a mean per noise level (in increasing order).
+EFFECTS: dict[str, Callable[[list[np.ndarray]], float]] = {
+    "mean": lambda means: means[0].mean(),
+    "highest": lambda means: means[0].max(),
+    "change": lambda means: means[0][-1] - means[0][0],
+    "difference": lambda means: (means[0] - means[1]).mean(),
+    "relative %": lambda means: 100 * (means[0].mean() / means[1].mean() - 1),
+    "lead": lambda means: (means[0] - np.max(means[1:], axis=0)).mean(),
+}
+
+# One entry per claim of the paper (SPEC 10): how its effect is measured and on which side of
+# which value the paper puts it.
+# fmt: off
+CLAIMS: dict[str, list[Claim]] = {
+    "sparse-cartpole": [
+        Claim("SAC optimal (about 200) without noise",
+              measured="SAC's return at sigma = 0",
+              effect="mean", methods=("sac",), settings="zero", claimed=(">=", OPTIMAL_RETURN)),
+        Claim("SAC fails as the noise grows",
+              measured="SAC's return at the largest sigma - at sigma = 0",
+              effect="change", methods=("sac",), settings="zero and largest", claimed=("<", 0.0)),
+        Claim("DBC never optimal",
+              measured="DBC's highest return over sigma",
+              effect="highest", methods=("dbc",), settings="all", claimed=("<", OPTIMAL_RETURN)),
+        Claim("DeePS above SAC with noise",
+              measured="DeePS - SAC, mean over sigma > 0",
+              effect="difference", methods=("deeps", "sac"), settings="noisy", claimed=(">", 0.0)),
+        Claim("DeePS w/ ir above DeePS",
+              measured="DeePS w/ ir - DeePS, mean over sigma",
+              effect="difference", methods=("deeps-ir", "deeps"), settings="all",
+              claimed=(">", 0.0)),
+        Claim("no latent constraint fails",
+              measured="DeePS, no constraint - DeePS, mean over sigma",
+              effect="difference", methods=("deeps-none", "deeps"), settings="all",
+              claimed=("<", 0.0)),
+        Claim("projection at least as good as normalize",
+              measured="DeePS - DeePS, normalize, mean over sigma",
+              effect="difference", methods=("deeps", "deeps-normalize"), settings="all",
+              claimed=(">=", 0.0)),
+    ],
+    "randomized-cartpole": [
+        Claim("DeePS +53.5% over SAC on average",
+              measured="DeePS / SAC - 1, means over sigma, %",
+              effect="relative %", methods=("deeps", "sac"), settings="all", claimed=(">", 0.0),
+              paper="+53.5%"),
+        Claim("DeePS +79.0% over DBC on average",
+              measured="DeePS / DBC - 1, means over sigma, %",
+              effect="relative %", methods=("deeps", "dbc"), settings="all", claimed=(">", 0.0),
+              paper="+79.0%"),
+        Claim("DBC marginally ahead of DeePS at sigma = 0",
+              measured="DBC - DeePS at sigma = 0",
+              effect="difference", methods=("dbc", "deeps"), settings="zero", claimed=(">", 0.0)),
+    ],
+    "crossing": [
+        Claim("DeePS 0.403 on test",
+              measured="DeePS's test return",
+              effect="mean", methods=("deeps",), settings="all", claimed=("=", 0.403),
+              metric="final_test_return", paper="0.403"),
+        Claim("DeePS above PPO, DBC and RAPID on test",
+              measured="DeePS - best of PPO, DBC, RAPID, test",
+              effect="lead", methods=("deeps", "ppo", "dbc", "rapid"), settings="all",
+              claimed=(">", 0.0), metric="final_test_return", paper="0.403 vs 0.224, 0.224, 0.202"),
+        Claim("DBC best on train",
+              measured="DBC - best of PPO, RAPID, DeePS, train",
+              effect="lead", methods=("dbc", "ppo", "rapid", "deeps"), settings="all",
+              claimed=(">", 0.0), metric="final_train_return"),
+    ],
+}
+# fmt: on
+
+
+def claim_settings(claim: Claim, runs: list[dict]) -> list[Optional[float]]:
+    """The noise levels (crossing: [None]) the claim's effect is measured at: those of its
+    `settings` where every one of its methods has runs."""
+    noises = {r["noise"] for r in runs}
+    common = sorted(
+        n for n in noises if all(len(final_scores(runs, m, claim.metric, n)) for m in claim.methods)
+    )
+    if claim.settings == "zero":
+        return [n for n in common if n == 0.0]
+    if claim.settings == "noisy":
+        return [n for n in common if n > 0.0]
+    if claim.settings == "zero and largest":
+        return [0.0, common[-1]] if 0.0 in common and common[-1] > 0.0 else []
+    return common
+
+
+def judge(claimed: tuple[str, float], low: float, high: float) -> str:
+    """holds: the interval lies on the claimed side (contains the claimed value); does not hold:
+    it lies on the other side (excludes the value); inconclusive: it straddles the boundary."""
+    side, value = claimed
+    if side == "=":
+        return "holds" if low <= value <= high else "does not hold"
+    on_claimed_side = {">": np.greater, ">=": np.greater_equal, "<": np.less}[side]
+    ends_inside = [bool(on_claimed_side(end, value)) for end in (low, high)]
+    return "holds" if all(ends_inside) else "inconclusive" if any(ends_inside) else "does not hold"
+
+
+def measure_claim(claim: Claim, runs: list[dict]) -> dict:
+    """The claim's effect, its 95% interval, the runs of each cell, and the verdict."""
+    settings = claim_settings(claim, runs)
+    if not settings:
+        return {"settings": [], "counts": {}, "verdict": "inconclusive (no runs)"}
+    cells = [final_scores(runs, m, claim.metric, n) for m in claim.methods for n in settings]
+
+    def statistic(*matrices):
+        means = np.array([m.mean() for m in matrices]).reshape(len(claim.methods), len(settings))
+        return np.array([EFFECTS[claim.effect](list(means))])
+
+    point, low, high = (float(v[0]) for v in stratified_bootstrap(cells, statistic))
+    counts = {
+        m: [len(cells[i * len(settings) + j]) for j in range(len(settings))]
+        for i, m in enumerate(claim.methods)
+    }
+    fewest = min(len(c) for c in cells)
+    verdict = judge(claim.claimed, low, high)
+    if fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
+        verdict = (
+            f"inconclusive ({fewest} run{'s' * (fewest > 1)} in a cell; the interval: {verdict})"
+        )
+    return {
+        "settings": settings,
+        "counts": counts,
+        "effect": (point, low, high),
+        "verdict": verdict,
+    }
+
+
+def format_verdicts(experiment: str, runs: list[dict]) -> str:
+    """One row per paper claim: the effect measured, its 95% interval, and the verdict."""
+    lines = [
+        "| paper's claim | effect measured | sigma | runs per cell | effect | 95% CI | claimed "
+        "| paper | verdict |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for claim in CLAIMS[experiment]:
+        result = measure_claim(claim, runs)
+        digits = 3 if experiment == "crossing" else 1
+        unit = "%" if claim.effect == "relative %" else ""
+        effect, interval = "–", "–"
+        if "effect" in result:
+            point, low, high = result["effect"]
+            effect = f"{point:.{digits}f}{unit}"
+            interval = f"[{low:.{digits}f}, {high:.{digits}f}]{unit}"
+        sigma = (
+            "–" if result["settings"] in ([], [None]) else ", ".join(map(str, result["settings"]))
+        )
+        counts = ", ".join(
+            f"{METHODS[experiment][m][0]} {'/'.join(map(str, c))}"
+            for m, c in result["counts"].items()
+        )
+        side, value = claim.claimed
+        lines.append(
+            f"| {claim.text} | {claim.measured} | {sigma} | {counts or '–'} | {effect} | {interval} "
+            f"| {side} {value:g}{unit} | {claim.paper or '–'} | {result['verdict']} |"
+        )
     return "\n".join(lines)
 
 
@@ -641,6 +1025,70 @@ def format_code_versions(runs: list[dict]) -> str:
     return f"Code versions (git commit of each run): {listed}."
 
 
+def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) -> list[str]:
+    """The report's rliable statistics, probability of improvement, performance profile and
+    verdicts per paper claim, with the text that says how they are computed."""
+    scale = (
+        "crossing returns as they are (already in [0, 1])"
+        if experiment == "crossing"
+        else f"cart-pole returns divided by their maximum, {CARTPOLE_MAX_RETURN:g}"
+    )
+    bootstrap = (
+        f"95% stratified-bootstrap intervals (rliable, percentile method, {BOOTSTRAP_REPS} "
+        f"resamples of the runs within each cell, seed {BOOTSTRAP_SEED})"
+    )
+    _, profile_levels = profile_settings(experiment, runs)
+    profile_over = (
+        "the Test column"
+        if experiment == "crossing"
+        else "noise levels "
+        + "; ".join(
+            f"{METHODS[experiment][m][0]} {', '.join(map(str, levels))}"
+            for m, levels in profile_levels.items()
+        )
+    )
+    return [
+        "## Statistics",
+        f"Interquartile mean and mean of the final scores, normalized to [0, 1] ({scale}), "
+        f"with {bootstrap}. "
+        + (
+            "The all-sigma column pools a method's noise levels as tasks (IQM of all its runs, "
+            "mean of the levels' means). "
+            if experiment != "crossing"
+            else ""
+        )
+        + "The runs column: the number of runs (seeds) of each column's cell.",
+        format_statistics(experiment, runs),
+        "Probability of improvement of DeePS over each other method: the chance that a DeePS "
+        "run scores higher than a run of X on the same task, ties counting half, averaged over "
+        + (
+            "the tasks (each score column on its own)"
+            if experiment == "crossing"
+            else "the noise levels where both have runs"
+        )
+        + f", with {bootstrap}.",
+        format_improvement(experiment, runs),
+        f"Performance profile ({out_profile.name}): the fraction of each method's runs whose "
+        f"normalized final score exceeds tau, with its 95% band, over {profile_over}.",
+        f"![performance profile]({out_profile.name})",
+        "## The paper's claims",
+        "The effect of each claim is computed from the cells' mean final returns (not normalized),"
+        f" its interval from the same bootstrap. Verdict: holds when the 95% interval lies "
+        "entirely on the claimed side (a claimed value: the interval contains it); does not hold "
+        "when it lies entirely on the other side (excludes the value); inconclusive when it "
+        f"straddles the boundary, when a cell has fewer than {MIN_RUNS_FOR_VERDICT} runs (the "
+        "interval lies within the range of the runs, and the range of n runs covers their "
+        "median with probability 1 - 2 * 0.5^n only: 50% for 2 runs, 75% for 3), or when a "
+        "method has no runs at the claim's settings. Only noise levels where all the claim's methods have runs count."
+        + (
+            f" Optimal: a mean return of at least {OPTIMAL_RETURN:g}."
+            if experiment == "sparse-cartpole"
+            else ""
+        ),
+        format_verdicts(experiment, runs),
+    ]
+
+
 def write_report(
     experiment: str,
     root: str = "bench_runs",
@@ -659,7 +1107,9 @@ def write_report(
             + ("" if total_timesteps is None else f" with __steps{total_timesteps}")
         )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
+    out_profile = Path(out_dir) / f"{experiment}_profile.png"
     plot_curves(experiment, runs, out_png)
+    plot_profile(experiment, runs, out_profile)
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -676,12 +1126,11 @@ def write_report(
             )
             + " Best mean per column in bold.",
             format_table(experiment, runs),
-            "Interquartile mean over all runs (stratified bootstrap over settings, 2000 resamples):",
-            format_iqm(experiment, runs),
             f"Paper's reported result: {PAPER_RESULTS[experiment]}",
             format_code_versions(runs),
             f"![curves]({out_png.name})",
         ]
+        + statistics_sections(experiment, runs, out_profile)
         + (
             [
                 "Success rate per layout outside training at the end of the runs (the 32 layouts "
@@ -694,7 +1143,7 @@ def write_report(
         )
     )
     out_md.write_text(text + "\n")
-    print(f"wrote {out_md} and {out_png}")
+    print(f"wrote {out_md}, {out_png} and {out_profile}")
     return out_md
 
 

@@ -7,6 +7,7 @@ import ast
 import json
 import os
 import runpy
+import struct
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -217,3 +218,17 @@ def manual_eval_returns(module, encoder, actor, args, seed: int, episodes: int) 
             done = terminated or truncated
         env.close()
     return returns
+
+
+def assert_plot_image(png: Path) -> None:
+    """A real PNG image whose colored lines (not white, gray or black) cross most of its width:
+    the plotted curves, not a legend alone, which would cover a few columns."""
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
+    width, height = struct.unpack(">II", data[16:24])
+    assert width >= 300 and height >= 200
+    from matplotlib import image
+
+    pixels = image.imread(png)[..., :3]
+    colored = pixels.max(axis=-1) - pixels.min(axis=-1) > 0.1
+    assert colored.any(axis=0).sum() > width / 2

@@ -1,7 +1,7 @@
 """Tests of benchmark.py (SPEC section 10): the three experiments' grids and their command lines
 (each parsed by its script's own ``Args``), the dry run, the sweep runner (resume, failures,
-logs, one thread per run), the statistics (IQM, stratified bootstrap), the run-folder parser,
-and the report of a tiny sweep of real runs."""
+logs, one thread per run), the run-folder parser, and the report of a tiny sweep of real runs
+(the report's statistics: tests/test_report_stats.py)."""
 
 from __future__ import annotations
 
@@ -10,18 +10,17 @@ import itertools
 import json
 import shlex
 import shutil
-import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import tyro
-from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, run_tiny
+from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, assert_plot_image, run_tiny
 
 import benchmark
 import envs
-from benchmark import Job, build_grid, iqm, load_runs, run_grid, run_job, stratified_bootstrap_ci
+from benchmark import Job, build_grid, load_runs, run_grid, run_job
 
 NOISES = (0.0, 0.1, 0.2, 0.5, 1.0)
 RANDOMIZED = (
@@ -401,82 +400,6 @@ def test_run_job_uses_one_thread_and_the_cwd(code, tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics
-# ---------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    "scores, expected",
-    [
-        ([1, 2, 3, 4, 5, 6, 7, 8], 4.5),  # the mean of 3, 4, 5, 6
-        ([8, 1, 7, 2, 6, 3, 5, 4], 4.5),  # order does not matter
-        ([1, 2, 3, 4, 5, 6, 7, 1000], 4.5),  # robust to an outlier
-        ([[1, 2, 3, 4], [5, 6, 7, 8]], 4.5),  # flattened
-        ([3.25] * 7, 3.25),
-    ],
-)
-def test_iqm(scores, expected):
-    assert iqm(np.array(scores)) == pytest.approx(expected)
-
-
-def random_tasks(seed: int = 0) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return [rng.normal(0, 1, 10), rng.normal(100, 20, 6), rng.normal(50, 5, 8)]
-
-
-def test_bootstrap_interval_contains_the_point_and_is_deterministic():
-    tasks = random_tasks()
-    point, low, high = stratified_bootstrap_ci(tasks, reps=500, seed=3)
-    assert point == pytest.approx(iqm(np.concatenate(tasks)))
-    assert low <= point <= high and low < high
-    assert stratified_bootstrap_ci(tasks, reps=500, seed=3) == (point, low, high)
-    assert stratified_bootstrap_ci(tasks, reps=500, seed=4) != (point, low, high)
-    _, low50, high50 = stratified_bootstrap_ci(tasks, reps=500, confidence=0.5, seed=3)
-    assert low <= low50 < high50 <= high
-
-
-@pytest.mark.parametrize(
-    "tasks, expected",
-    [
-        ([[2.5, 2.5, 2.5]], 2.5),  # constant data
-        ([[], [2.5, 2.5]], 2.5),  # an empty task is dropped
-        # Two tasks of very different scale: resampled within each task, every resample holds
-        # four 0s and four 100s (IQM 50); an unstratified bootstrap would mix them.
-        ([[0.0] * 4, [100.0] * 4], 50.0),
-    ],
-)
-def test_bootstrap_collapses_when_every_stratified_resample_is_the_same(tasks, expected):
-    point, low, high = stratified_bootstrap_ci([np.array(t) for t in tasks], reps=300)
-    assert (point, low, high) == pytest.approx((expected, expected, expected))
-
-
-def test_bootstrap_resamples_within_tasks():
-    """Against a hand-rolled stratified bootstrap, with an IQM written out (sort, drop a
-    quarter each side), and narrower than an unstratified bootstrap of the pooled runs."""
-    tasks = random_tasks(1)
-    reps, seed = 400, 5
-
-    def my_iqm(x):
-        x = np.sort(x)
-        k = len(x) // 4
-        return x[k : len(x) - k].mean()
-
-    rng = np.random.default_rng(seed)
-    samples = [
-        my_iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
-        for _ in range(reps)
-    ]
-    point, low, high = stratified_bootstrap_ci(tasks, reps=reps, seed=seed)
-    assert (low, high) == pytest.approx(tuple(np.quantile(samples, [0.025, 0.975])))
-
-    pooled = np.concatenate(tasks)
-    rng = np.random.default_rng(seed)
-    unstratified = [my_iqm(pooled[rng.integers(0, len(pooled), len(pooled))]) for _ in range(reps)]
-    u_low, u_high = np.quantile(unstratified, [0.025, 0.975])
-    assert high - low < 0.8 * (u_high - u_low)
-
-
-# ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
 
@@ -594,28 +517,23 @@ def test_code_versions_are_counted_most_common_first():
 
 
 def test_report_iqm(sweep):
+    """The IQM row of SAC: normalized returns (over 200), two runs so nothing is trimmed, the
+    interval within the runs' range; a single noise level, so the pooled column agrees."""
     text = sweep["md"].read_text()
-    iqm_section = text[text.index("Interquartile mean") :]
-    label, metric, point, ci, runs = table_row(iqm_section, "SAC")
-    returns = [s["metrics"]["final_eval_return"] for s in sweep["sac"]]
-    assert (label, metric, runs) == ("SAC", "Return", "2")
-    assert point == f"{np.mean(returns):.3f}"  # two runs: nothing is trimmed
-    low, high = (float(x) for x in ci.strip("[]").split(","))
-    assert min(returns) - 1e-3 <= low <= float(point) <= high <= max(returns) + 1e-3
+    iqm_section = text[text.index("IQM:") : text.index("Mean:")]
+    assert table_row(iqm_section, "method") == ["method", f"sigma = {NOISE}", "all sigma", "runs"]
+    label, cell, pooled, runs = table_row(iqm_section, "SAC")
+    scores = np.array([s["metrics"]["final_eval_return"] for s in sweep["sac"]]) / 200
+    assert (label, runs, pooled) == ("SAC", "2", cell)
+    shown_point, interval = cell.split(" [")
+    low, high = (float(x) for x in interval.rstrip("]").split(", "))
+    assert shown_point == f"{scores.mean():.3f}"
+    point = float(shown_point)
+    assert scores.min() - 1e-3 <= low <= point <= high <= scores.max() + 1e-3
 
 
 def test_report_plot(sweep):
-    png = sweep["out_dir"] / "randomized-cartpole.png"
-    data = png.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
-    width, height = struct.unpack(">II", data[16:24])
-    assert width >= 300 and height >= 200
-    from matplotlib import image
-
-    pixels = image.imread(png)[..., :3]
-    colored = pixels.max(axis=-1) - pixels.min(axis=-1) > 0.1  # not white, gray or black
-    # the curves (and band) cross the panel; the legend alone would cover a few columns
-    assert colored.any(axis=0).sum() > width / 2
+    assert_plot_image(sweep["out_dir"] / "randomized-cartpole.png")
 
 
 def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):

@@ -1,10 +1,10 @@
-"""The README documents every flag of every script and the quick start it promises."""
+"""The README is a front page that links what it names, and `--help` documents every flag."""
 
-import dataclasses
-import importlib
+import re
 from pathlib import Path
 
 import pytest
+from conftest import args_docstrings, help_text, squash
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -20,14 +20,21 @@ SCRIPTS = [
 
 
 @pytest.mark.parametrize("module_name", SCRIPTS)
-def test_every_flag_is_in_the_hyperparameter_tables(module_name):
-    module = importlib.import_module(module_name)
-    missing = [
-        field.name
-        for field in dataclasses.fields(module.Args)
-        if field.name != "exp_name" and f"`--{field.name.replace('_', '-')}`" not in README
-    ]
-    assert not missing, f"{module_name} flags missing from README: {missing}"
+def test_help_is_the_reference_for_every_flag(module_name, capsys):
+    """The README sends readers to ``--help`` for flags: it must show each one's docstring."""
+    text = help_text(f"{module_name}.py", capsys)
+    for name, (_, doc) in args_docstrings(f"{module_name}.py").items():
+        flag = "--" + name.replace("_", "-")
+        assert flag in text, flag
+        assert doc and squash(doc) in squash(text), f"help of {flag} does not show its docstring"
+
+
+def test_readme_is_a_front_page():
+    """At most 250 lines, and every local link resolves."""
+    assert len(README.splitlines()) <= 250
+    for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", README):
+        if not target.startswith("http"):
+            assert (ROOT / target).exists(), target
 
 
 def test_quick_start_commands():

@@ -884,6 +884,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if cmd.workers < 1 and cmd.launcher == "local":
+        print(f"error: --workers must be >= 1, got {cmd.workers}", file=sys.stderr)
+        return 2
     if cmd.dry_run:
         for job in jobs:
             print(" ".join(["python", *job.command[1:]]))

@@ -770,3 +770,11 @@ def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
     steps, values = benchmark.run_curve(run, "eval/unseen_return_greedy")
     np.testing.assert_array_equal(steps, [500, 1000])
     np.testing.assert_array_equal(values, [0.2, 0.4])
+
+
+@pytest.mark.parametrize("workers", [0, -1])
+def test_main_rejects_no_workers(workers, capsys, tmp_path):
+    args = ["run", "--experiment", "crossing", "--seeds", "1", "--root", str(tmp_path)]
+    assert benchmark.main([*args, "--workers", str(workers)]) == 2
+    assert f"error: --workers must be >= 1, got {workers}" in capsys.readouterr().err
+    assert not (tmp_path / "crossing").exists()  # nothing ran

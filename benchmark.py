@@ -698,6 +698,134 @@ def write_report(
     return out_md
 
 
+# ---------------------------------------------------------------------------------------------
+# The metric's diagnostics (DBC and DeePS): what each loss term pulls on the encoder, and the
+# learned distance against its target, over training
+# ---------------------------------------------------------------------------------------------
+
+DIAGNOSTIC_PREFIXES = ("grad_norms/", "metric/")
+CURVE_FILE = "diagnostics_curve.json"
+
+
+def diagnostics_curve(run_path: Path, points: int = 100) -> dict[str, list[list[float]]]:
+    """Each diagnostic tag of a run's event file as at most `points` [step, median] pairs: the
+    median of consecutive logged values, so a curve fits in a small file beside summary.json."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    curves = {}
+    for tag in acc.Tags()["scalars"]:
+        if not tag.startswith(DIAGNOSTIC_PREFIXES):
+            continue
+        events = acc.Scalars(tag)
+        chunks = np.array_split(np.arange(len(events)), min(points, len(events)))
+        curves[tag] = [
+            [events[c[-1]].step, float(np.median([events[i].value for i in c]))] for c in chunks
+        ]
+    return curves
+
+
+def load_diagnostics_curve(run: dict) -> dict[str, np.ndarray]:
+    """The run's diagnostics curve: from its event file (and saved beside summary.json), or
+    from the saved file where no event file is left."""
+    path = run["path"] / CURVE_FILE
+    if list(run["path"].glob("events.out.tfevents.*")):
+        curves = diagnostics_curve(run["path"])
+        if curves:
+            path.write_text(json.dumps(curves))
+    if not path.exists():
+        return {}
+    return {tag: np.array(points) for tag, points in json.loads(path.read_text()).items()}
+
+
+def format_diagnostics(runs: list[dict]) -> str:
+    """Per run, the second-half medians that summary.json keeps: each term's gradient norm on the
+    encoder, the metric's over the forward model's, and the learned distance against its target."""
+    lines = [
+        "| run | metric grad | model grad | RL grad | metric / model | learned distance "
+        "| target | policy or reward distance | embedding std |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        d = run["summary"].get("diagnostics", {})
+        metric_grad = d.get("grad_norms/deeps_loss", d.get("grad_norms/bisim_loss"))
+        model_grad = d.get("grad_norms/transition_loss")
+        distance = d.get("metric/policy_distance", d.get("metric/reward_distance"))
+        ratio = metric_grad / model_grad if metric_grad is not None and model_grad else None
+        cells = [
+            metric_grad,
+            model_grad,
+            d.get("grad_norms/rl_loss"),
+            ratio,
+            d.get("metric/learned_distance"),
+            d.get("metric/target"),
+            distance,
+            d.get("metric/embedding_std"),
+        ]
+        text = ["–" if v is None else f"{v:.3g}" for v in cells]
+        lines.append(f"| {run['path'].name} | " + " | ".join(text) + " |")
+    return "\n".join(lines)
+
+
+def plot_diagnostics(runs: list[dict], out_png: Path) -> None:
+    """One column per run: gradient norms per term (log scale), then learned distance, target,
+    policy distance and embedding spread, over training."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = [load_diagnostics_curve(r) for r in runs]
+    fig, axes = plt.subplots(2, len(runs), figsize=(4 * len(runs), 6), squeeze=False)
+    for col, (run, curve) in enumerate(zip(runs, curves)):
+        top, bottom = axes[0][col], axes[1][col]
+        for tag, points in sorted(curve.items()):
+            ax = top if tag.startswith("grad_norms/") else bottom
+            ax.plot(points[:, 0], points[:, 1], label=tag.split("/", 1)[1], linewidth=1)
+        top.set_yscale("log")
+        top.set_title(run["path"].name, fontsize=8)
+        top.set_ylabel("gradient norm on the encoder")
+        bottom.set_ylabel("batch mean")
+        bottom.set_xlabel("environment steps")
+        for ax in (top, bottom):
+            if ax.lines:
+                ax.legend(fontsize=6)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def write_diagnostics_report(
+    experiment: str, root: str = "bench_runs", out_dir: str = "results"
+) -> Path:
+    """results/<experiment>-metric.md and .png: the diagnostics of every run that has them."""
+    runs = [r for r in load_runs(experiment, root) if r["summary"].get("diagnostics")]
+    if not runs:
+        raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
+    out_md = Path(out_dir) / f"{experiment}-metric.md"
+    out_png = out_md.with_suffix(".png")
+    plot_diagnostics(runs, out_png)
+    text = "\n\n".join(
+        [
+            f"# {experiment}: the metric's diagnostics",
+            "Medians over the second half of each run (summary.json's `diagnostics`). Gradient "
+            "norms are of each loss term as weighted in the total loss, on the encoder's "
+            "parameters; the metric is DeePS's or DBC's loss, the model the forward-model loss, "
+            "RL the critic (SAC) or PPO loss. Distances are batch means; the embedding std is "
+            "the spread of the metric's embedding (psi(phi(s)) for DeePS, phi(s) for DBC) across "
+            "the batch, averaged over its dimensions.",
+            format_diagnostics(runs),
+            format_code_versions(runs),
+            f"![diagnostics]({out_png.name})",
+        ]
+    )
+    out_md.write_text(text + "\n")
+    print(f"wrote {out_md} and {out_png}")
+    return out_md
+
+
 @dataclass
 class Run:
     """Run an experiment's grid (skipping finished runs)."""
@@ -750,6 +878,18 @@ class Report:
     """where results/<experiment>.md and .png go"""
     total_timesteps: Optional[int] = None
     """report the `run --total-timesteps N` sweep instead of the full-length runs"""
+
+
+@dataclass
+class Diagnostics:
+    """Tabulate and plot the metric's diagnostics of an experiment's DBC and DeePS runs."""
+
+    experiment: Experiment
+    """which of the paper's experiments"""
+    root: str = "bench_runs"
+    """where the run folders are (each run's curve is saved beside its summary.json)"""
+    out_dir: str = "results"
+    """where results/<experiment>-metric.md and .png go"""
 
 
 @dataclass
@@ -863,8 +1003,11 @@ def launch_on_slurm(cmd: Run, jobs: list[Job], argv: list[str]) -> int:
 
 def main(argv: Optional[list[str]] = None) -> int:
     cmd = tyro.extras.subcommand_cli_from_dict(
-        {"run": Run, "report": Report, "speed": Speed}, args=argv
+        {"run": Run, "report": Report, "diagnostics": Diagnostics, "speed": Speed}, args=argv
     )
+    if isinstance(cmd, Diagnostics):
+        write_diagnostics_report(cmd.experiment, cmd.root, cmd.out_dir)
+        return 0
     if isinstance(cmd, Report):
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0

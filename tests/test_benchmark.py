@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tyro
-from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, run_tiny
+from conftest import DEEPS, NOISE, REPO_ROOT, SAC, SMALL_MODEL, TOTAL_STEPS, read_scalars, run_tiny
 
 import benchmark
 import envs
@@ -778,3 +778,37 @@ def test_main_rejects_no_workers(workers, capsys, tmp_path):
     assert benchmark.main([*args, "--workers", str(workers)]) == 2
     assert f"error: --workers must be >= 1, got {workers}" in capsys.readouterr().err
     assert not (tmp_path / "crossing").exists()  # nothing ran
+
+
+def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
+    """`diagnostics` tabulates summary.json's medians, saves each run's curve (medians of
+    consecutive logged values) beside it, and works from that file once the events are gone."""
+    run_dir = tmp_path / "bench" / "sparse-cartpole"
+    run = run_tiny(DEEPS, run_dir, f"deeps__noise{NOISE}__seed1", *SMALL_MODEL)
+    out = benchmark.write_diagnostics_report(
+        "sparse-cartpole", str(tmp_path / "bench"), str(tmp_path)
+    )
+    d = run.summary["diagnostics"]
+    row = table_row(out.read_text(), f"deeps__noise{NOISE}__seed1")
+    expected = [
+        d["grad_norms/deeps_loss"],
+        d["grad_norms/transition_loss"],
+        d["grad_norms/rl_loss"],
+        d["grad_norms/deeps_loss"] / d["grad_norms/transition_loss"],
+        d["metric/learned_distance"],
+        d["metric/target"],
+        d["metric/policy_distance"],
+        d["metric/embedding_std"],
+    ]
+    assert row[1:] == [f"{v:.3g}" for v in expected]
+    saved = json.loads((run.path / benchmark.CURVE_FILE).read_text())
+    logged = read_scalars(run.path)["metric/target"]
+    assert len(saved["metric/target"]) == min(100, len(logged))
+    chunks = np.array_split(np.array(logged), len(saved["metric/target"]))
+    expected_curve = [[c[-1][0], np.median(c[:, 1])] for c in chunks]
+    np.testing.assert_allclose(saved["metric/target"], expected_curve, rtol=1e-6)
+    for event_file in run.path.glob("events.out.tfevents.*"):
+        event_file.unlink()
+    reloaded = benchmark.load_diagnostics_curve({"path": run.path})
+    np.testing.assert_allclose(reloaded["metric/target"], expected_curve, rtol=1e-6)
+    assert (tmp_path / "sparse-cartpole-metric.png").stat().st_size > 5_000

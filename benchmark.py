@@ -42,8 +42,11 @@ import tyro
 from tqdm import tqdm
 
 PROJECT_DIR = Path(__file__).resolve().parent
-Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing"]
+Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier"]
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
+# The project's extension (not the paper's): where on the noise axis each method breaks.
+FRONTIER_NOISE_LEVELS = (1.0, 2.0, 4.0)
+ALPHA1 = "--init-alpha 1.0"  # a standard SAC's initial temperature, beside the paper's 0.01
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -65,6 +68,10 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         # The project's ablation: the forward-model loss alone shapes the encoder.
         "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
+        # The project's extension: every method with a standard SAC's initial temperature.
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "dbc-alpha1": ("DBC, α₀ = 1", "dbc_sac.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
     },
     "randomized-cartpole": {
         "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
@@ -83,7 +90,27 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
         "deeps-model-only": ("DeePS, model only", "deeps_ppo_crossing.py", "--deeps-coef 0"),
     },
+    # Sparse reward, sigma in FRONTIER_NOISE_LEVELS with 8 noise dimensions, and sigma = 1 with
+    # 32 (the "-32d" methods run at sigma = 1 only, see METHOD_NOISE_LEVELS).
+    "noise-frontier": {
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
+        "deeps": ("DeePS", "deeps_sac.py", ""),
+        "sac-alpha1-32d": (
+            "SAC, α₀ = 1, 32 dims",
+            "sac_continuous_cartpole.py",
+            f"{ALPHA1} --noise-dims 32",
+        ),
+        "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
+        "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
+    },
 }
+
+# Methods that run at some noise levels only (default: every level of the grid).
+METHOD_NOISE_LEVELS = {
+    "noise-frontier": {m: (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")}
+}
+DEFAULT_NOISE_LEVELS = {"noise-frontier": FRONTIER_NOISE_LEVELS}
 
 # What the paper reports (SPEC 10); its Table 2 and 3 bodies were lost with the extraction.
 PAPER_RESULTS = {
@@ -94,6 +121,8 @@ PAPER_RESULTS = {
     "marginally ahead of DeePS at sigma = 0 (20 runs).",
     "crossing": "test: DeePS 0.403, PPO and DBC about 0.224, RAPID about 0.202; DBC best on "
     "train (5 runs; 100 train / 30 test episodes).",
+    "noise-frontier": "none: this experiment is the project's extension. The paper's SAC rows "
+    "use the initial temperature 0.01; the alpha_0 = 1 rows are a standard SAC's.",
 }
 
 
@@ -135,12 +164,16 @@ def build_grid(
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     settings: tuple[Optional[float], ...] = (None,)
     if experiment != "crossing":
-        settings = tuple(noise_levels) if noise_levels is not None else NOISE_LEVELS
+        default = DEFAULT_NOISE_LEVELS.get(experiment, NOISE_LEVELS)
+        settings = tuple(noise_levels) if noise_levels is not None else default
     out = Path(root) / experiment
     jobs = []
     for seed in range(first_seed, first_seed + seeds):
         for noise in settings:
             for method in methods or tuple(table):
+                only_at = METHOD_NOISE_LEVELS.get(experiment, {}).get(method)
+                if only_at is not None and noise not in only_at:
+                    continue
                 _, script, flags = table[method]
                 name = run_name(method, noise, seed, total_timesteps)
                 script_path = os.path.relpath(PROJECT_DIR / script)
@@ -630,6 +663,40 @@ def format_layout_success(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot_frontier(runs: list[dict], out_png: Path) -> None:
+    """Final evaluation return against the noise sigma, one line per method (mean and each seed's
+    run); the 32-dimension methods are single points at their sigma."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS["noise-frontier"])}
+    for m, (label, _, _) in METHODS["noise-frontier"].items():
+        mine = [r for r in runs if r["method"] == m]
+        if not mine:
+            continue
+        noises = sorted({r["noise"] for r in mine})
+        finals = [
+            [r["summary"]["metrics"]["final_eval_return"] for r in mine if r["noise"] == n]
+            for n in noises
+        ]
+        marker = "s" if m.endswith("-32d") else "o"
+        ax.plot(noises, [np.mean(f) for f in finals], marker=marker, color=colors[m], label=label)
+        for n, f in zip(noises, finals):
+            ax.scatter([n] * len(f), f, color=colors[m], alpha=0.3, s=12, marker=marker)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("noise sigma (8 noise dimensions; squares: 32)")
+    ax.set_ylabel("final evaluation return")
+    ax.set_ylim(0, 205)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
@@ -660,6 +727,8 @@ def write_report(
         )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
     plot_curves(experiment, runs, out_png)
+    if experiment == "noise-frontier":
+        plot_frontier(runs, out_png.with_name(f"{experiment}-frontier.png"))
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -682,6 +751,7 @@ def write_report(
             format_code_versions(runs),
             f"![curves]({out_png.name})",
         ]
+        + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])
         + (
             [
                 "Success rate per layout outside training at the end of the runs (the 32 layouts "

@@ -69,6 +69,9 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             ("--deeps-coef", "0"),
             {**NO_IR, "latent_constraint": "projection", "deeps_coef": 0.0},
         ),
+        "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0}),
+        "dbc-alpha1": ("dbc_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
+        "deeps-alpha1": ("deeps_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
     },
     "randomized-cartpole": {
         "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
@@ -91,8 +94,37 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
         "deeps": ("deeps_ppo_crossing.py", (), {}),
         "deeps-model-only": ("deeps_ppo_crossing.py", ("--deeps-coef", "0"), {"deeps_coef": 0.0}),
     },
+    "noise-frontier": {
+        "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"sparsity": 0.01}),
+        "deeps-alpha1": ("deeps_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0}),
+        "deeps": ("deeps_sac.py", (), {"init_alpha": 0.01, "noise_dims": 8}),
+        "sac-alpha1-32d": (
+            "sac_continuous_cartpole.py",
+            ("--init-alpha", "1.0", "--noise-dims", "32"),
+            {"init_alpha": 1.0, "noise_dims": 32},
+        ),
+        "deeps-alpha1-32d": (
+            "deeps_sac.py",
+            ("--init-alpha", "1.0", "--noise-dims", "32"),
+            {"init_alpha": 1.0, "noise_dims": 32},
+        ),
+        "deeps-32d": ("deeps_sac.py", ("--noise-dims", "32"), {"noise_dims": 32}),
+    },
 }
-SETTINGS = {"sparse-cartpole": NOISES, "randomized-cartpole": NOISES, "crossing": (None,)}
+SETTINGS = {
+    "sparse-cartpole": NOISES,
+    "randomized-cartpole": NOISES,
+    "crossing": (None,),
+    "noise-frontier": (1.0, 2.0, 4.0),
+}
+# Methods that run at some settings only: the 32-dimension frontier at sigma = 1.
+ONLY_AT = {
+    ("noise-frontier", m): (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")
+}
+
+
+def settings_of(experiment: str, method: str) -> tuple:
+    return ONLY_AT.get((experiment, method), SETTINGS[experiment])
 
 
 def options(tokens) -> dict[str, str | None]:
@@ -150,11 +182,14 @@ def check_job(job: Job, experiment: str, root: Path, steps=None, python=sys.exec
 @pytest.mark.parametrize("experiment", list(GRIDS))
 def test_grid_is_methods_by_settings_by_seeds(experiment, seeds, tmp_path):
     jobs = build_grid(experiment, seeds, root=str(tmp_path), python="my-python")
-    methods, settings = GRIDS[experiment], SETTINGS[experiment]
-    assert len(jobs) == len(methods) * len(settings) * seeds
-    assert {(j.method, j.noise, j.seed) for j in jobs} == set(
-        itertools.product(methods, settings, range(1, seeds + 1))
-    )
+    expected = {
+        (m, n, s)
+        for m in GRIDS[experiment]
+        for n in settings_of(experiment, m)
+        for s in range(1, seeds + 1)
+    }
+    assert len(jobs) == len(expected)
+    assert {(j.method, j.noise, j.seed) for j in jobs} == expected
     for field in ("name", "run_path", "log_path"):
         assert len({getattr(j, field) for j in jobs}) == len(jobs), field
     for job in jobs:
@@ -812,3 +847,27 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     reloaded = benchmark.load_diagnostics_curve({"path": run.path})
     np.testing.assert_allclose(reloaded["metric/target"], expected_curve, rtol=1e-6)
     assert (tmp_path / "sparse-cartpole-metric.png").stat().st_size > 5_000
+
+
+def test_noise_frontier_report_plots_return_against_noise(tmp_path):
+    root = tmp_path / "bench" / "noise-frontier"
+    finals = {("sac-alpha1", 1.0): 200.0, ("sac-alpha1", 4.0): 10.0, ("deeps-32d", 1.0): 150.0}
+    for (method, noise), final in finals.items():
+        folder = root / f"{method}__noise{noise}__seed1"
+        folder.mkdir(parents=True)
+        summary = {
+            "metrics": {"final_eval_return": final},
+            "eval_curve": [[1000, final]],
+            "sps": 10.0,
+            "code_version": "abc",
+            "args": {"total_timesteps": 1000},
+        }
+        (folder / "summary.json").write_text(json.dumps(summary))
+    out = benchmark.write_report(
+        "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
+    )
+    text = out.read_text()
+    assert "![frontier](noise-frontier-frontier.png)" in text
+    assert table_row(text, "SAC, α₀ = 1")[1:4] == ["**200.0 (0.0)**", "**10.0 (0.0)**", "1"]
+    assert table_row(text, "DeePS, 32 dims")[1:3] == ["150.0 (0.0)", "–"]
+    assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000

@@ -238,6 +238,28 @@ def layout_fingerprint(env: gym.Env) -> bytes:
 
 
 # ---------------------------------------------------------------------------------------------
+# Evaluation seeds
+# ---------------------------------------------------------------------------------------------
+
+EVAL_SEED_BASE = 10**9  # above any run seed, so no evaluation shares a training env's seed
+
+
+def eval_seed(run_seed: int, eval_index: int, episodes: int, stream: int = 0) -> int:
+    """First seed of an evaluation's `episodes` consecutive seeds (env i gets seed + i).
+
+    Disjoint across runs (run seeds 0-999), across a run's evaluations, and across its
+    evaluation streams (test and unseen layouts) while eval_index * episodes < 100,000.
+    """
+    if not (0 <= run_seed < 1000 and 0 <= stream < 10 and 0 <= eval_index * episodes < 10**5):
+        raise ValueError(
+            f"eval_seed needs 0 <= run_seed < 1000, 0 <= stream < 10 and fewer than 100,000 "
+            f"evaluation episodes, got run_seed={run_seed}, stream={stream}, "
+            f"eval_index={eval_index}, episodes={episodes}"
+        )
+    return EVAL_SEED_BASE + 10**6 * run_seed + 10**5 * stream + episodes * eval_index
+
+
+# ---------------------------------------------------------------------------------------------
 # Provenance of a run
 # ---------------------------------------------------------------------------------------------
 

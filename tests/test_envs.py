@@ -562,3 +562,24 @@ def test_code_version_outside_git_is_none(tmp_path, monkeypatch):
     monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))
     monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))  # no repository above
     assert envs.code_version() is None
+
+
+def test_eval_seeds_are_disjoint_across_runs_evaluations_and_streams():
+    """No two evaluation episodes of a five-seed grid share a seed: the cart-pole's 26
+    evaluations of 10 episodes, the crossing's 31 test evaluations of 30 (stream 0) and 7
+    unseen-layout ones of 320 (stream 1)."""
+    families = {"cart-pole": [(0, 26, 10)], "crossing": [(0, 31, 30), (1, 7, 320)]}
+    for family, streams in families.items():
+        seeds = [
+            envs.eval_seed(run_seed, k, episodes, stream) + i
+            for run_seed in range(1, 6)
+            for stream, evaluations, episodes in streams
+            for k in range(evaluations)
+            for i in range(episodes)
+        ]
+        assert len(seeds) == len(set(seeds)), family
+        assert min(seeds) >= envs.EVAL_SEED_BASE  # far from any training seed
+    with pytest.raises(ValueError, match="run_seed"):
+        envs.eval_seed(1000, 0, 10)
+    with pytest.raises(ValueError, match="100,000"):
+        envs.eval_seed(1, 400, 320)

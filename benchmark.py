@@ -44,8 +44,11 @@ import tyro
 from tqdm import tqdm
 
 PROJECT_DIR = Path(__file__).resolve().parent
-Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing"]
+Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier"]
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
+# The project's extension (not the paper's): where on the noise axis each method breaks.
+FRONTIER_NOISE_LEVELS = (1.0, 2.0, 4.0)
+ALPHA1 = "--init-alpha 1.0"  # a standard SAC's initial temperature, beside the paper's 0.01
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -67,6 +70,10 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         # The project's ablation: the forward-model loss alone shapes the encoder.
         "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
+        # The project's extension: every method with a standard SAC's initial temperature.
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "dbc-alpha1": ("DBC, α₀ = 1", "dbc_sac.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
     },
     "randomized-cartpole": {
         "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
@@ -85,7 +92,27 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
         "deeps-model-only": ("DeePS, model only", "deeps_ppo_crossing.py", "--deeps-coef 0"),
     },
+    # Sparse reward, sigma in FRONTIER_NOISE_LEVELS with 8 noise dimensions, and sigma = 1 with
+    # 32 (the "-32d" methods run at sigma = 1 only, see METHOD_NOISE_LEVELS).
+    "noise-frontier": {
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
+        "deeps": ("DeePS", "deeps_sac.py", ""),
+        "sac-alpha1-32d": (
+            "SAC, α₀ = 1, 32 dims",
+            "sac_continuous_cartpole.py",
+            f"{ALPHA1} --noise-dims 32",
+        ),
+        "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
+        "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
+    },
 }
+
+# Methods that run at some noise levels only (default: every level of the grid).
+METHOD_NOISE_LEVELS = {
+    "noise-frontier": {m: (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")}
+}
+DEFAULT_NOISE_LEVELS = {"noise-frontier": FRONTIER_NOISE_LEVELS}
 
 # What the paper reports (SPEC 10); its Table 2 and 3 bodies were lost with the extraction.
 PAPER_RESULTS = {
@@ -96,6 +123,8 @@ PAPER_RESULTS = {
     "marginally ahead of DeePS at sigma = 0 (20 runs).",
     "crossing": "test: DeePS 0.403, PPO and DBC about 0.224, RAPID about 0.202; DBC best on "
     "train (5 runs; 100 train / 30 test episodes).",
+    "noise-frontier": "none: this experiment is the project's extension. The paper's SAC rows "
+    "use the initial temperature 0.01; the alpha_0 = 1 rows are a standard SAC's.",
 }
 
 
@@ -137,12 +166,16 @@ def build_grid(
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     settings: tuple[Optional[float], ...] = (None,)
     if experiment != "crossing":
-        settings = tuple(noise_levels) if noise_levels is not None else NOISE_LEVELS
+        default = DEFAULT_NOISE_LEVELS.get(experiment, NOISE_LEVELS)
+        settings = tuple(noise_levels) if noise_levels is not None else default
     out = Path(root) / experiment
     jobs = []
     for seed in range(first_seed, first_seed + seeds):
         for noise in settings:
             for method in methods or tuple(table):
+                only_at = METHOD_NOISE_LEVELS.get(experiment, {}).get(method)
+                if only_at is not None and noise not in only_at:
+                    continue
                 _, script, flags = table[method]
                 name = run_name(method, noise, seed, total_timesteps)
                 script_path = os.path.relpath(PROJECT_DIR / script)
@@ -905,6 +938,8 @@ def format_verdicts(experiment: str, runs: list[dict]) -> str:
         "| paper | verdict |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    if not CLAIMS.get(experiment):  # the project's own experiments
+        return "No claim of the paper concerns this experiment."
     for claim in CLAIMS[experiment]:
         result = measure_claim(claim, runs)
         digits = 3 if experiment == "crossing" else 1
@@ -1014,6 +1049,40 @@ def format_layout_success(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot_frontier(runs: list[dict], out_png: Path) -> None:
+    """Final evaluation return against the noise sigma, one line per method (mean and each seed's
+    run); the 32-dimension methods are single points at their sigma."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS["noise-frontier"])}
+    for m, (label, _, _) in METHODS["noise-frontier"].items():
+        mine = [r for r in runs if r["method"] == m]
+        if not mine:
+            continue
+        noises = sorted({r["noise"] for r in mine})
+        finals = [
+            [r["summary"]["metrics"]["final_eval_return"] for r in mine if r["noise"] == n]
+            for n in noises
+        ]
+        marker = "s" if m.endswith("-32d") else "o"
+        ax.plot(noises, [np.mean(f) for f in finals], marker=marker, color=colors[m], label=label)
+        for n, f in zip(noises, finals):
+            ax.scatter([n] * len(f), f, color=colors[m], alpha=0.3, s=12, marker=marker)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("noise sigma (8 noise dimensions; squares: 32)")
+    ax.set_ylabel("final evaluation return")
+    ax.set_ylim(0, 205)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
@@ -1110,6 +1179,8 @@ def write_report(
     out_profile = Path(out_dir) / f"{experiment}_profile.png"
     plot_curves(experiment, runs, out_png)
     plot_profile(experiment, runs, out_profile)
+    if experiment == "noise-frontier":
+        plot_frontier(runs, out_png.with_name(f"{experiment}-frontier.png"))
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -1130,6 +1201,7 @@ def write_report(
             format_code_versions(runs),
             f"![curves]({out_png.name})",
         ]
+        + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])
         + statistics_sections(experiment, runs, out_profile)
         + (
             [
@@ -1144,6 +1216,134 @@ def write_report(
     )
     out_md.write_text(text + "\n")
     print(f"wrote {out_md}, {out_png} and {out_profile}")
+    return out_md
+
+
+# ---------------------------------------------------------------------------------------------
+# The metric's diagnostics (DBC and DeePS): what each loss term pulls on the encoder, and the
+# learned distance against its target, over training
+# ---------------------------------------------------------------------------------------------
+
+DIAGNOSTIC_PREFIXES = ("grad_norms/", "metric/")
+CURVE_FILE = "diagnostics_curve.json"
+
+
+def diagnostics_curve(run_path: Path, points: int = 100) -> dict[str, list[list[float]]]:
+    """Each diagnostic tag of a run's event file as at most `points` [step, median] pairs: the
+    median of consecutive logged values, so a curve fits in a small file beside summary.json."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    curves = {}
+    for tag in acc.Tags()["scalars"]:
+        if not tag.startswith(DIAGNOSTIC_PREFIXES):
+            continue
+        events = acc.Scalars(tag)
+        chunks = np.array_split(np.arange(len(events)), min(points, len(events)))
+        curves[tag] = [
+            [events[c[-1]].step, float(np.median([events[i].value for i in c]))] for c in chunks
+        ]
+    return curves
+
+
+def load_diagnostics_curve(run: dict) -> dict[str, np.ndarray]:
+    """The run's diagnostics curve: from its event file (and saved beside summary.json), or
+    from the saved file where no event file is left."""
+    path = run["path"] / CURVE_FILE
+    if list(run["path"].glob("events.out.tfevents.*")):
+        curves = diagnostics_curve(run["path"])
+        if curves:
+            path.write_text(json.dumps(curves))
+    if not path.exists():
+        return {}
+    return {tag: np.array(points) for tag, points in json.loads(path.read_text()).items()}
+
+
+def format_diagnostics(runs: list[dict]) -> str:
+    """Per run, the second-half medians that summary.json keeps: each term's gradient norm on the
+    encoder, the metric's over the forward model's, and the learned distance against its target."""
+    lines = [
+        "| run | metric grad | model grad | RL grad | metric / model | learned distance "
+        "| target | policy or reward distance | embedding std |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        d = run["summary"].get("diagnostics", {})
+        metric_grad = d.get("grad_norms/deeps_loss", d.get("grad_norms/bisim_loss"))
+        model_grad = d.get("grad_norms/transition_loss")
+        distance = d.get("metric/policy_distance", d.get("metric/reward_distance"))
+        ratio = metric_grad / model_grad if metric_grad is not None and model_grad else None
+        cells = [
+            metric_grad,
+            model_grad,
+            d.get("grad_norms/rl_loss"),
+            ratio,
+            d.get("metric/learned_distance"),
+            d.get("metric/target"),
+            distance,
+            d.get("metric/embedding_std"),
+        ]
+        text = ["–" if v is None else f"{v:.3g}" for v in cells]
+        lines.append(f"| {run['path'].name} | " + " | ".join(text) + " |")
+    return "\n".join(lines)
+
+
+def plot_diagnostics(runs: list[dict], out_png: Path) -> None:
+    """One column per run: gradient norms per term (log scale), then learned distance, target,
+    policy distance and embedding spread, over training."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = [load_diagnostics_curve(r) for r in runs]
+    fig, axes = plt.subplots(2, len(runs), figsize=(4 * len(runs), 6), squeeze=False)
+    for col, (run, curve) in enumerate(zip(runs, curves)):
+        top, bottom = axes[0][col], axes[1][col]
+        for tag, points in sorted(curve.items()):
+            ax = top if tag.startswith("grad_norms/") else bottom
+            ax.plot(points[:, 0], points[:, 1], label=tag.split("/", 1)[1], linewidth=1)
+        top.set_yscale("log")
+        top.set_title(run["path"].name, fontsize=8)
+        top.set_ylabel("gradient norm on the encoder")
+        bottom.set_ylabel("batch mean")
+        bottom.set_xlabel("environment steps")
+        for ax in (top, bottom):
+            if ax.lines:
+                ax.legend(fontsize=6)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def write_diagnostics_report(
+    experiment: str, root: str = "bench_runs", out_dir: str = "results"
+) -> Path:
+    """results/<experiment>-metric.md and .png: the diagnostics of every run that has them."""
+    runs = [r for r in load_runs(experiment, root) if r["summary"].get("diagnostics")]
+    if not runs:
+        raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
+    out_md = Path(out_dir) / f"{experiment}-metric.md"
+    out_png = out_md.with_suffix(".png")
+    plot_diagnostics(runs, out_png)
+    text = "\n\n".join(
+        [
+            f"# {experiment}: the metric's diagnostics",
+            "Medians over the second half of each run (summary.json's `diagnostics`). Gradient "
+            "norms are of each loss term as weighted in the total loss, on the encoder's "
+            "parameters; the metric is DeePS's or DBC's loss, the model the forward-model loss, "
+            "RL the critic (SAC) or PPO loss. Distances are batch means; the embedding std is "
+            "the spread of the metric's embedding (psi(phi(s)) for DeePS, phi(s) for DBC) across "
+            "the batch, averaged over its dimensions.",
+            format_diagnostics(runs),
+            format_code_versions(runs),
+            f"![diagnostics]({out_png.name})",
+        ]
+    )
+    out_md.write_text(text + "\n")
+    print(f"wrote {out_md} and {out_png}")
     return out_md
 
 
@@ -1199,6 +1399,18 @@ class Report:
     """where results/<experiment>.md and .png go"""
     total_timesteps: Optional[int] = None
     """report the `run --total-timesteps N` sweep instead of the full-length runs"""
+
+
+@dataclass
+class Diagnostics:
+    """Tabulate and plot the metric's diagnostics of an experiment's DBC and DeePS runs."""
+
+    experiment: Experiment
+    """which of the paper's experiments"""
+    root: str = "bench_runs"
+    """where the run folders are (each run's curve is saved beside its summary.json)"""
+    out_dir: str = "results"
+    """where results/<experiment>-metric.md and .png go"""
 
 
 @dataclass
@@ -1312,8 +1524,11 @@ def launch_on_slurm(cmd: Run, jobs: list[Job], argv: list[str]) -> int:
 
 def main(argv: Optional[list[str]] = None) -> int:
     cmd = tyro.extras.subcommand_cli_from_dict(
-        {"run": Run, "report": Report, "speed": Speed}, args=argv
+        {"run": Run, "report": Report, "diagnostics": Diagnostics, "speed": Speed}, args=argv
     )
+    if isinstance(cmd, Diagnostics):
+        write_diagnostics_report(cmd.experiment, cmd.root, cmd.out_dir)
+        return 0
     if isinstance(cmd, Report):
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
@@ -1332,6 +1547,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    if cmd.workers < 1 and cmd.launcher == "local":
+        print(f"error: --workers must be >= 1, got {cmd.workers}", file=sys.stderr)
         return 2
     if cmd.dry_run:
         for job in jobs:

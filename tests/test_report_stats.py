@@ -272,6 +272,13 @@ def test_verdict_table_has_a_row_per_claim():
     assert verdicts["DBC never optimal"] == "inconclusive (no runs)"
 
 
+def test_an_experiment_without_paper_claims_says_so():
+    runs = cell("deeps", 1.0, around(150.0))
+    assert benchmark.format_verdicts("noise-frontier", runs) == (
+        "No claim of the paper concerns this experiment."
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # The report
 # ---------------------------------------------------------------------------------------------

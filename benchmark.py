@@ -15,21 +15,27 @@ Usage:
 `run` starts each script invocation of the grid on a pool of worker processes (one torch
 thread each), writes each run's output to `<root>/<experiment>/logs/<run>.log`, skips runs
 whose `summary.json` exists (an interrupted sweep resumes) and lists failed runs at the end.
+`run --launcher slurm` submits the same commands as one Slurm job array (docs/cluster.md).
 `report` reads the runs' summaries and TensorBoard event files and writes
-`results/<experiment>.md` (mean (std) table in the paper's layout, interquartile mean with a
-95% stratified-bootstrap interval) and `results/<experiment>.png` (curves, 95% CI bands).
+`results/<experiment>.md` (mean (std) table in the paper's layout; with rliable, interquartile
+mean and mean with 95% stratified-bootstrap intervals, the probability of improvement of DeePS
+over each method, and a verdict per paper claim), `results/<experiment>.png` (curves, 95% CI
+bands) and `results/<experiment>_profile.png` (performance profiles).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import shlex
+import shutil
 import subprocess
 import sys
 import time
 from collections import Counter
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -38,8 +44,11 @@ import tyro
 from tqdm import tqdm
 
 PROJECT_DIR = Path(__file__).resolve().parent
-Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing"]
+Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier"]
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
+# The project's extension (not the paper's): where on the noise axis each method breaks.
+FRONTIER_NOISE_LEVELS = (1.0, 2.0, 4.0)
+ALPHA1 = "--init-alpha 1.0"  # a standard SAC's initial temperature, beside the paper's 0.01
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -61,6 +70,10 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         # The project's ablation: the forward-model loss alone shapes the encoder.
         "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
+        # The project's extension: every method with a standard SAC's initial temperature.
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "dbc-alpha1": ("DBC, α₀ = 1", "dbc_sac.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
     },
     "randomized-cartpole": {
         "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
@@ -79,7 +92,27 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
         "deeps-model-only": ("DeePS, model only", "deeps_ppo_crossing.py", "--deeps-coef 0"),
     },
+    # Sparse reward, sigma in FRONTIER_NOISE_LEVELS with 8 noise dimensions, and sigma = 1 with
+    # 32 (the "-32d" methods run at sigma = 1 only, see METHOD_NOISE_LEVELS).
+    "noise-frontier": {
+        "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
+        "deeps-alpha1": ("DeePS, α₀ = 1", "deeps_sac.py", ALPHA1),
+        "deeps": ("DeePS", "deeps_sac.py", ""),
+        "sac-alpha1-32d": (
+            "SAC, α₀ = 1, 32 dims",
+            "sac_continuous_cartpole.py",
+            f"{ALPHA1} --noise-dims 32",
+        ),
+        "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
+        "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
+    },
 }
+
+# Methods that run at some noise levels only (default: every level of the grid).
+METHOD_NOISE_LEVELS = {
+    "noise-frontier": {m: (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")}
+}
+DEFAULT_NOISE_LEVELS = {"noise-frontier": FRONTIER_NOISE_LEVELS}
 
 # What the paper reports (SPEC 10); its Table 2 and 3 bodies were lost with the extraction.
 PAPER_RESULTS = {
@@ -90,6 +123,8 @@ PAPER_RESULTS = {
     "marginally ahead of DeePS at sigma = 0 (20 runs).",
     "crossing": "test: DeePS 0.403, PPO and DBC about 0.224, RAPID about 0.202; DBC best on "
     "train (5 runs; 100 train / 30 test episodes).",
+    "noise-frontier": "none: this experiment is the project's extension. The paper's SAC rows "
+    "use the initial temperature 0.01; the alpha_0 = 1 rows are a standard SAC's.",
 }
 
 
@@ -131,12 +166,16 @@ def build_grid(
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     settings: tuple[Optional[float], ...] = (None,)
     if experiment != "crossing":
-        settings = tuple(noise_levels) if noise_levels is not None else NOISE_LEVELS
+        default = DEFAULT_NOISE_LEVELS.get(experiment, NOISE_LEVELS)
+        settings = tuple(noise_levels) if noise_levels is not None else default
     out = Path(root) / experiment
     jobs = []
     for seed in range(first_seed, first_seed + seeds):
         for noise in settings:
             for method in methods or tuple(table):
+                only_at = METHOD_NOISE_LEVELS.get(experiment, {}).get(method)
+                if only_at is not None and noise not in only_at:
+                    continue
                 _, script, flags = table[method]
                 name = run_name(method, noise, seed, total_timesteps)
                 script_path = os.path.relpath(PROJECT_DIR / script)
@@ -160,13 +199,14 @@ def build_grid(
     return jobs
 
 
-def run_job(job: Job, cwd: str) -> int:
-    """Runs one job with one torch thread, its output into its log file; returns the exit code.
+def run_job(job: Job, cwd: str, threads: int = 1) -> int:
+    """Runs one job with `threads` torch threads, its output into its log file; returns the exit
+    code.
 
     A command that cannot start returns 127 with the reason in its log (the sweep goes on).
     """
     job.log_path.parent.mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     with open(job.log_path, "w") as log:
         try:
             return subprocess.run(
@@ -199,31 +239,271 @@ def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics: interquartile mean with a stratified bootstrap (Agarwal et al. 2021, "Deep RL at
-# the edge of the statistical precipice"), on scipy's trimmed mean.
+# Slurm launcher: one job array per grid through submitit. Each Slurm job runs one run's command
+# (the one `--dry-run` prints); `<root>/<experiment>/slurm/<run>.json` records its job id, so that
+# a run that is still queued or running is not submitted again.
 # ---------------------------------------------------------------------------------------------
 
+SLURM_POLL_SECONDS = 30  # how often `run --launcher slurm --wait` asks squeue
 
-def iqm(scores: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% of the scores."""
-    from scipy.stats import trim_mean
+# squeue states of a job that has finished (squeue shows them for a few minutes after the end);
+# every other state means the job is queued, running, or about to run again.
+SLURM_ENDED_STATES = {
+    "BOOT_FAIL",
+    "CANCELLED",
+    "COMPLETED",
+    "DEADLINE",
+    "FAILED",
+    "NODE_FAIL",
+    "OUT_OF_MEMORY",
+    "PREEMPTED",
+    "TIMEOUT",
+}
 
-    return float(trim_mean(np.asarray(scores, dtype=float).ravel(), 0.25))
+
+def run_on_cluster(job: Job, cwd: str, threads: int) -> int:
+    """The body of one Slurm job: runs `job` from a clean run folder, raises if it failed.
+
+    A job that Slurm requeues (preemption, node failure) starts here again: the earlier
+    attempt's partial folder is removed first, so that no event files of two attempts mix.
+    """
+    job = replace(job, run_path=Path(cwd) / job.run_path, log_path=Path(cwd) / job.log_path)
+    if (job.run_path / "summary.json").exists():
+        return 0
+    shutil.rmtree(job.run_path, ignore_errors=True)
+    code = run_job(job, cwd, threads)
+    if code != 0 or not (job.run_path / "summary.json").exists():
+        # an exception marks the Slurm job FAILED and puts the message into its .err file
+        raise RuntimeError(f"{job.name} failed (exit {code}); log: {job.log_path}")
+    return code
 
 
-def stratified_bootstrap_ci(
-    scores_by_task: list[np.ndarray], reps: int = 2000, confidence: float = 0.95, seed: int = 0
+def squeue_states() -> dict[str, str]:
+    """Job id -> state of the user's jobs in the Slurm queue, one line per array task."""
+    out = subprocess.run(
+        ["squeue", "--me", "--array", "--noheader", "--format=%i %T"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    return dict(line.split() for line in out.splitlines() if line.strip())
+
+
+def slurm_folder(job: Job) -> Path:
+    """`<root>/<experiment>/slurm/`: the grid's submission records and submitit's files."""
+    return job.run_path.parent / "slurm"
+
+
+def submission_path(job: Job) -> Path:
+    return slurm_folder(job) / f"{job.name}.json"
+
+
+def read_submission(job: Job) -> Optional[dict]:
+    path = submission_path(job)
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def write_submission(job: Job, job_id: str) -> dict:
+    path = submission_path(job)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"job_id": job_id, "submitted": time.strftime("%Y-%m-%d %H:%M:%S")}
+    record["command"] = list(job.command)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    os.replace(tmp, path)
+    return record
+
+
+def slurm_parameters(cmd: Run) -> dict:
+    """submitit's executor parameters from the `run --slurm-*` options."""
+    additional = {}
+    for item in cmd.slurm_additional:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--slurm-additional takes key=value items, got {item!r}")
+        additional[key] = value
+    parameters = {
+        "timeout_min": cmd.slurm_time,
+        "cpus_per_task": cmd.slurm_cpus_per_task,
+        "slurm_job_name": f"deeps-{cmd.experiment}",
+        "slurm_additional_parameters": additional,
+    }
+    if cmd.slurm_partition is not None:
+        parameters["slurm_partition"] = cmd.slurm_partition
+    if cmd.slurm_mem is not None:
+        parameters["slurm_mem"] = cmd.slurm_mem
+    if cmd.slurm_array_parallelism is not None:
+        parameters["slurm_array_parallelism"] = cmd.slurm_array_parallelism
+    return parameters
+
+
+def is_queued(record: Optional[dict], states: dict[str, str]) -> bool:
+    """Whether the job of a submission record is pending, running or requeued."""
+    return (
+        record is not None and states.get(record["job_id"], "COMPLETED") not in SLURM_ENDED_STATES
+    )
+
+
+def submit_grid(
+    jobs: list[Job],
+    executor,
+    threads: int = 1,
+    wait: bool = False,
+    queue_states: Callable[[], dict[str, str]] = squeue_states,
+    poll_seconds: float = 30.0,
+) -> dict[str, list]:
+    """Submits the runs that have no summary.json and are not queued or running already, as one
+    job array of `executor` (a submitit executor); with `wait`, waits for every queued run of
+    the grid to end and lists the failed ones with their log and Slurm job id."""
+    finished = [job for job in jobs if (job.run_path / "summary.json").exists()]
+    records = {job.name: read_submission(job) for job in jobs if job not in finished}
+    records = {name: record for name, record in records.items() if record}
+    states = queue_states() if records else {}  # nothing submitted before: no need for Slurm
+    queued = [job for job in jobs if is_queued(records.get(job.name), states)]
+    todo = [job for job in jobs if job not in finished and job not in queued]
+    result = {"skipped": finished, "queued": queued, "submitted": todo, "done": [], "failed": []}
+    print(
+        f"{len(jobs)} runs in the grid, {len(finished)} already finished, {len(queued)} queued "
+        f"or running, {len(todo)} to submit"
+    )
+    for job in todo:
+        if job.name in records:  # its job ended without a summary.json
+            print(f"resubmitting {job.name}: {failure_note(job, records[job.name])}")
+    if todo:
+        cwd = os.getcwd()
+        submitted = executor.map_array(
+            run_on_cluster, todo, [cwd] * len(todo), [threads] * len(todo)
+        )
+        for job, slurm_job in zip(todo, submitted):
+            records[job.name] = write_submission(job, slurm_job.job_id)
+        print(f"submitted {len(todo)} runs as Slurm job array {submitted[0].job_id.split('_')[0]}")
+    else:
+        print("nothing to submit")
+    if not wait:
+        return result
+    waiting = queued + todo
+    while True:
+        states = queue_states()  # one squeue call per poll, for the whole grid
+        if not any(is_queued(records[job.name], states) for job in waiting):
+            break
+        time.sleep(poll_seconds)
+    for job in waiting:
+        ok = (job.run_path / "summary.json").exists()
+        result["done" if ok else "failed"].append(job)
+    for job in result["failed"]:
+        print(f"FAILED {job.name}: {failure_note(job, records[job.name])}")
+    finished_now = len(finished) + len(result["done"])
+    print(f"{finished_now} of {len(jobs)} runs finished, {len(result['failed'])} failed")
+    return result
+
+
+def failure_note(job: Job, record: dict) -> str:
+    """Where to look: the run's log, and submitit's Slurm output (time limit, memory, ...)."""
+    slurm_err = slurm_folder(job) / "submitit" / f"{record['job_id']}_0_log.err"
+    return f"Slurm job {record['job_id']}; log: {job.log_path}; Slurm's stderr: {slurm_err}"
+
+
+def make_slurm_executor(folder: Path, parameters: dict, cluster: str = "slurm"):
+    """A submitit executor (its scripts and Slurm's output go into `folder`)."""
+    import submitit  # optional: pip install -e ".[cluster]"
+
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster)
+    executor.update_parameters(**parameters)
+    return executor
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics on rliable (Agarwal et al. 2021, "Deep RL at the edge of the statistical
+# precipice"): interquartile mean and mean with stratified-bootstrap intervals, probability of
+# improvement, performance profiles. A cell is the runs of one method at one setting (noise
+# level, or crossing's train / test column); the bootstrap resamples runs within each cell.
+# ---------------------------------------------------------------------------------------------
+
+BOOTSTRAP_REPS = 2000  # enough for stable 95% percentile intervals, and a report in seconds
+BOOTSTRAP_SEED = 0
+CARTPOLE_MAX_RETURN = 200.0
+
+
+def normalized(experiment: str, scores: np.ndarray) -> np.ndarray:
+    """Scores on [0, 1]: cart-pole returns over their maximum; crossing returns already are."""
+    return scores if experiment == "crossing" else scores / CARTPOLE_MAX_RETURN
+
+
+def stratified_bootstrap(
+    cells: list[np.ndarray],
+    statistic: Callable[..., np.ndarray],
+    reps: Optional[int] = None,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """statistic(*cells) (a 1-D array) and its 95% percentile interval, from rliable's bootstrap
+    that resamples each cell's runs independently (cells may hold different numbers of runs).
+
+    Returns (point, low, high); the statistic gets each cell as a (runs, 1) matrix, rliable's
+    (runs x tasks) layout. reps=None: BOOTSTRAP_REPS, read at each call (a test may lower it)."""
+    from rliable import library
+
+    matrices = [np.asarray(c, dtype=float).reshape(-1, 1) for c in cells]
+    # rliable draws its resamples from numpy's global generator (np.random.choice), whatever its
+    # random_state argument says; seeding it here makes the report reproducible.
+    saved_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        points, intervals = library.get_interval_estimates(
+            {"cells": matrices}, statistic, reps=reps or BOOTSTRAP_REPS
+        )
+    finally:
+        np.random.set_state(saved_state)
+    return points["cells"], intervals["cells"][0], intervals["cells"][1]
+
+
+def iqm_and_mean(cells: list[np.ndarray], **bootstrap) -> tuple[np.ndarray, np.ndarray]:
+    """IQM and mean of each cell and of all cells together, with 95% intervals.
+
+    Returns two (3, cells + 1) arrays, rows point / low / high: the IQMs and the means, the
+    last column over all cells (the IQM of the pooled runs, rliable's mean of the cells' means).
+    """
+    from rliable import metrics
+
+    def statistic(*matrices):
+        iqms = [metrics.aggregate_iqm(m) for m in matrices]
+        means = [metrics.aggregate_mean(m) for m in matrices]
+        pooled_iqm = metrics.aggregate_iqm(np.concatenate(matrices))
+        return np.array([*iqms, pooled_iqm, *means, np.mean(means)])
+
+    estimates = np.stack(stratified_bootstrap(cells, statistic, **bootstrap))
+    return estimates[:, : len(cells) + 1], estimates[:, len(cells) + 1 :]
+
+
+def probability_of_improvement(
+    x_tasks: list[np.ndarray], y_tasks: list[np.ndarray], **bootstrap
 ) -> tuple[float, float, float]:
-    """IQM over all tasks' runs and its percentile interval, resampling runs within each task."""
-    rng = np.random.default_rng(seed)
-    tasks = [np.asarray(s, dtype=float) for s in scores_by_task if len(s)]
-    point = iqm(np.concatenate(tasks))
-    samples = [
-        iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
-        for _ in range(reps)
-    ]
-    alpha = (1 - confidence) / 2
-    return point, float(np.quantile(samples, alpha)), float(np.quantile(samples, 1 - alpha))
+    """P(X > Y) + P(X = Y) / 2 for a run of X and a run of Y on the same task, averaged over
+    the tasks (rliable's probability_of_improvement, task by task so that the tasks may hold
+    different numbers of runs), and its 95% interval. Returns (point, low, high)."""
+    from rliable import metrics
+
+    def statistic(*matrices):
+        xs, ys = matrices[: len(x_tasks)], matrices[len(x_tasks) :]
+        return np.array(
+            [np.mean([metrics.probability_of_improvement(x, y) for x, y in zip(xs, ys)])]
+        )
+
+    point, low, high = stratified_bootstrap([*x_tasks, *y_tasks], statistic, **bootstrap)
+    return float(point[0]), float(low[0]), float(high[0])
+
+
+def performance_profile(
+    tasks: list[np.ndarray], taus: np.ndarray, **bootstrap
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fraction of runs with a score above each tau, each task weighted equally (rliable's score
+    distribution), and its 95% band. Returns (profile, low, high)."""
+
+    def statistic(*matrices):
+        # rliable's library.score_distributions, with numpy broadcasting over tau instead of
+        # its np.vectorize (a hundred times faster, inside every resample)
+        return np.mean([np.mean(m > taus, axis=0) for m in matrices], axis=0)
+
+    return stratified_bootstrap(tasks, statistic, **bootstrap)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -264,19 +544,23 @@ def read_curve(run_path: Path, tag: str) -> tuple[np.ndarray, np.ndarray]:
     return np.array([e.step for e in events]), np.array([e.value for e in events])
 
 
+# tag -> (summary.json curve, its value column): where a curve is kept beside the event file.
 SUMMARY_CURVES = {
-    "eval/episodic_return": "eval_curve",
-    "eval/test_return": "eval_curve",
-    "charts/train_return": "train_curve",
+    "eval/episodic_return": ("eval_curve", 1),
+    "eval/test_return": ("eval_curve", 1),
+    "charts/train_return": ("train_curve", 1),
+    "eval/unseen_return": ("unseen_curve", 1),
+    "eval/unseen_return_greedy": ("unseen_curve", 2),
 }
 
 
 def run_curve(run: dict, tag: str) -> tuple[np.ndarray, np.ndarray]:
     """A run's curve from its event file, or from summary.json (coarser) where none is left."""
     steps, values = read_curve(run["path"], tag)
-    if not len(steps) and run["summary"].get(SUMMARY_CURVES.get(tag)):
-        points = np.array(run["summary"][SUMMARY_CURVES[tag]], dtype=float)
-        steps, values = points[:, 0], points[:, 1]
+    key, column = SUMMARY_CURVES.get(tag, (None, 1))
+    if not len(steps) and run["summary"].get(key):
+        points = np.array(run["summary"][key], dtype=float)
+        steps, values = points[:, 0], points[:, column]
     return steps, values
 
 
@@ -286,26 +570,41 @@ def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
         return [
             ("Train", "final_train_return", "charts/train_return"),
             ("Test", "final_test_return", "eval/test_return"),
+            ("Unseen 32", "final_unseen_return", "eval/unseen_return"),
+            ("Unseen 32 greedy", "final_unseen_return_greedy", "eval/unseen_return_greedy"),
         ]
     return [("Return", "final_eval_return", "eval/episodic_return")]
+
+
+def table_columns(experiment: str, runs: list[dict]) -> list[tuple[str, str, Optional[float]]]:
+    """(label, summary metric, noise level) of each column of the experiment's tables: one per
+    noise level that has runs, or crossing's train / test columns."""
+    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
+    if noises:
+        return [(f"sigma = {n}", "final_eval_return", n) for n in noises]
+    return [(label, metric, None) for label, metric, _ in metric_columns(experiment)]
+
+
+def final_scores(runs: list[dict], method: str, metric: str, noise: Optional[float]) -> np.ndarray:
+    """One cell's final scores, a value per run that has the metric (a run from before the
+    metric existed has none)."""
+    values = [
+        r["summary"]["metrics"].get(metric)
+        for r in runs
+        if r["method"] == method and r["noise"] == noise
+    ]
+    return np.array([v for v in values if v is not None and np.isfinite(v)], dtype=float)
 
 
 def format_table(experiment: str, runs: list[dict]) -> str:
     """The paper's layout: one row per method, a column per noise level (or train/test)."""
     methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
-    noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
-    columns = [(label, metric, None) for label, metric, _ in metric_columns(experiment)]
-    if noises:
-        columns = [(f"sigma = {n}", "final_eval_return", n) for n in noises]
-    cells: dict[tuple[str, int], np.ndarray] = {}
-    for m in methods:
-        for c, (_, metric, noise) in enumerate(columns):
-            values = [
-                r["summary"]["metrics"][metric]
-                for r in runs
-                if r["method"] == m and r["noise"] == noise
-            ]
-            cells[m, c] = np.array([v for v in values if v is not None and np.isfinite(v)])
+    columns = table_columns(experiment, runs)
+    cells = {
+        (m, c): final_scores(runs, m, metric, noise)
+        for m in methods
+        for c, (_, metric, noise) in enumerate(columns)
+    }
     best = {
         c: max((cells[m, c].mean() for m in methods if len(cells[m, c])), default=None)
         for c in range(len(columns))
@@ -336,25 +635,332 @@ def format_table(experiment: str, runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def format_iqm(experiment: str, runs: list[dict]) -> str:
-    """IQM over runs (stratified over settings) with a 95% bootstrap interval, per method."""
-    lines = ["| method | metric | IQM | 95% CI | runs |", "|---|---|---|---|---|"]
+def format_interval(point: float, low: float, high: float, digits: int = 3) -> str:
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def format_statistics(experiment: str, runs: list[dict]) -> str:
+    """IQM and mean of the normalized final scores with 95% intervals, per method and column
+    (and over all noise levels), and the number of runs of each column."""
+    columns = table_columns(experiment, runs)
+    pooled = experiment != "crossing"  # noise levels are tasks to pool; train and test are not
+    labels = [label for label, _, _ in columns] + (["all sigma"] if pooled else [])
+    header = [
+        "| method | " + " | ".join(labels) + " | runs |",
+        "|---|" + "---|" * (len(labels) + 1),
+    ]
+    tables = {"IQM": list(header), "Mean": list(header)}
     for m in METHODS[experiment]:
-        mine = [r for r in runs if r["method"] == m]
-        if not mine:
+        scores = [
+            normalized(experiment, final_scores(runs, m, metric, n)) for _, metric, n in columns
+        ]
+        filled = [c for c, s in enumerate(scores) if len(s)]
+        if not filled:
             continue
-        for label, metric, _ in metric_columns(experiment):
-            by_task = [
-                np.array([r["summary"]["metrics"][metric] for r in mine if r["noise"] == n])
-                for n in sorted({r["noise"] for r in mine}, key=lambda x: -1 if x is None else x)
-            ]
-            by_task = [t[np.isfinite(t)] for t in by_task]
-            if not sum(len(t) for t in by_task):
-                continue
-            point, low, high = stratified_bootstrap_ci(by_task)
-            lines.append(
-                f"| {METHODS[experiment][m][0]} | {label} | {point:.3f} | [{low:.3f}, {high:.3f}] | {sum(len(t) for t in by_task)} |"
+        iqms, means = iqm_and_mean([scores[c] for c in filled])
+        counts = "/".join(str(len(s)) for s in scores)
+        for name, estimates in (("IQM", iqms), ("Mean", means)):
+            cells = ["–"] * len(labels)
+            for j, c in enumerate(filled):
+                cells[c] = format_interval(*estimates[:, j])
+            if pooled:
+                cells[-1] = format_interval(*estimates[:, -1])
+            tables[name].append(
+                f"| {METHODS[experiment][m][0]} | " + " | ".join(cells) + f" | {counts} |"
             )
+    return "\n\n".join(f"{name}:\n\n" + "\n".join(lines) for name, lines in tables.items())
+
+
+def improvement_scores(experiment: str) -> list[tuple[str, str]]:
+    """(label, summary metric) of the scores the probability of improvement compares."""
+    if experiment == "crossing":
+        return [("Test", "final_test_return"), ("Unseen 32", "final_unseen_return")]
+    return [("Return", "final_eval_return")]
+
+
+def format_improvement(experiment: str, runs: list[dict]) -> str:
+    """Probability of improvement of DeePS over each other method, with its 95% interval:
+    cart-pole over the noise levels where both have runs, crossing per score column."""
+    lines = [
+        "| X | score | tasks | runs of DeePS / X | P(DeePS > X) | 95% CI |",
+        "|---|---|---|---|---|---|",
+    ]
+    noises = sorted({r["noise"] for r in runs}, key=lambda n: -1.0 if n is None else n)
+    for m in METHODS[experiment]:
+        if m == "deeps":
+            continue
+        for label, metric in improvement_scores(experiment):
+            deeps = {n: final_scores(runs, "deeps", metric, n) for n in noises}
+            other = {n: final_scores(runs, m, metric, n) for n in noises}
+            tasks = [n for n in noises if len(deeps[n]) and len(other[n])]
+            if not tasks:
+                continue
+            x_tasks, y_tasks = [deeps[n] for n in tasks], [other[n] for n in tasks]
+            point, low, high = probability_of_improvement(x_tasks, y_tasks)
+            task_names = (
+                "test layouts" if tasks == [None] else "sigma " + ", ".join(map(str, tasks))
+            )
+            runs_xy = f"{sum(map(len, x_tasks))} / {sum(map(len, y_tasks))}"
+            lines.append(
+                f"| {METHODS[experiment][m][0]} | {label} | {task_names} | {runs_xy} | "
+                f"{point:.2f} | [{low:.2f}, {high:.2f}] |"
+            )
+    return (
+        "\n".join(lines) if len(lines) > 2 else "No setting has runs of DeePS and another method."
+    )
+
+
+def profile_settings(experiment: str, runs: list[dict]) -> tuple[str, dict[str, list]]:
+    """The score and, per method with runs, the settings of its performance profile: the noise
+    levels that every such method has runs at (each method's own where none is common), or
+    crossing's Test column."""
+    metric = "final_test_return" if experiment == "crossing" else "final_eval_return"
+    noises = {r["noise"] for r in runs}
+    levels = {
+        m: {n for n in noises if len(final_scores(runs, m, metric, n))} for m in METHODS[experiment]
+    }
+    levels = {m: own for m, own in levels.items() if own}
+    common = set.intersection(*levels.values()) if levels else set()
+    return metric, {m: sorted(common or own) for m, own in levels.items()}
+
+
+def plot_profile(experiment: str, runs: list[dict], out_png: Path):
+    """Performance profile: per method, the fraction of runs whose normalized final score
+    exceeds tau (each setting weighted equally), with a 95% stratified-bootstrap band.
+    Returns the (closed) figure, for inspection."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    metric, settings = profile_settings(experiment, runs)
+    taus = np.linspace(0.0, 1.0, 101)
+    profiles, bands, colors = {}, {}, {}
+    for i, m in enumerate(METHODS[experiment]):
+        if m not in settings:
+            continue
+        tasks = [normalized(experiment, final_scores(runs, m, metric, n)) for n in settings[m]]
+        label = METHODS[experiment][m][0]
+        profile, low, high = performance_profile(tasks, taus)
+        profiles[label], bands[label] = profile, (low, high)
+        colors[label] = f"C{i % 10}"  # the curves' color of the method
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_utils.plot_performance_profiles(
+        profiles,
+        taus,
+        performance_profile_cis=bands,
+        ax=ax,
+        colors=colors,
+        xlabel=r"normalized score $\tau$",
+        ylabel=r"fraction of runs with score $> \tau$",
+        labelsize="medium",
+        ticklabelsize="medium",
+    )
+    ax.set_title("test return" if experiment == "crossing" else "final evaluation return")
+    if profiles:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+    return fig
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper's claims (SPEC 10) and their verdicts
+# ---------------------------------------------------------------------------------------------
+
+OPTIMAL_RETURN = 190.0  # "optimal" cart-pole: 95% of the maximum 200, the learning check's bar
+# Fewer runs in a cell than the paper's smallest protocol (5, crossing) and the verdict is
+# inconclusive: a percentile-bootstrap interval lies within the range of the runs, and the range
+# of n runs covers their median with probability 1 - 2 * 0.5**n only (50% at 2, 75% at 3).
+MIN_RUNS_FOR_VERDICT = 5
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims and how the report measures it."""
+
+    text: str
+    """the claim, as the paper makes it"""
+    measured: str
+    """the effect measured, in words"""
+    effect: str
+    """how the effect is computed from the cells' means: a key of EFFECTS"""
+    methods: tuple[str, ...]
+    """the methods of the effect, its subject first"""
+    settings: Literal["zero", "noisy", "all", "zero and largest"]
+    """its noise levels (of those where all its methods have runs): sigma = 0, sigma > 0, all,
+    or sigma = 0 and the largest; "all" for crossing (one setting)"""
+    claimed: tuple[str, float]
+    """the claimed side of the effect, (">", 0.0), (">=", 190.0), ("<", 0.0), or ("=", value):
+    the claimed value itself"""
+    metric: str = "final_eval_return"
+    """the summary metric of its cells"""
+    paper: str = ""
+    """the paper's number, where it gives one"""
+
+
+# effect -> its value from the cells' means: one array per method of the claim (in the claim's
+# order), with a mean per noise level (in increasing order).
+EFFECTS: dict[str, Callable[[list[np.ndarray]], float]] = {
+    "mean": lambda means: means[0].mean(),
+    "highest": lambda means: means[0].max(),
+    "change": lambda means: means[0][-1] - means[0][0],
+    "difference": lambda means: (means[0] - means[1]).mean(),
+    "relative %": lambda means: 100 * (means[0].mean() / means[1].mean() - 1),
+    "lead": lambda means: (means[0] - np.max(means[1:], axis=0)).mean(),
+}
+
+# One entry per claim of the paper (SPEC 10): how its effect is measured and on which side of
+# which value the paper puts it.
+# fmt: off
+CLAIMS: dict[str, list[Claim]] = {
+    "sparse-cartpole": [
+        Claim("SAC optimal (about 200) without noise",
+              measured="SAC's return at sigma = 0",
+              effect="mean", methods=("sac",), settings="zero", claimed=(">=", OPTIMAL_RETURN)),
+        Claim("SAC fails as the noise grows",
+              measured="SAC's return at the largest sigma - at sigma = 0",
+              effect="change", methods=("sac",), settings="zero and largest", claimed=("<", 0.0)),
+        Claim("DBC never optimal",
+              measured="DBC's highest return over sigma",
+              effect="highest", methods=("dbc",), settings="all", claimed=("<", OPTIMAL_RETURN)),
+        Claim("DeePS above SAC with noise",
+              measured="DeePS - SAC, mean over sigma > 0",
+              effect="difference", methods=("deeps", "sac"), settings="noisy", claimed=(">", 0.0)),
+        Claim("DeePS w/ ir above DeePS",
+              measured="DeePS w/ ir - DeePS, mean over sigma",
+              effect="difference", methods=("deeps-ir", "deeps"), settings="all",
+              claimed=(">", 0.0)),
+        Claim("no latent constraint fails",
+              measured="DeePS, no constraint - DeePS, mean over sigma",
+              effect="difference", methods=("deeps-none", "deeps"), settings="all",
+              claimed=("<", 0.0)),
+        Claim("projection at least as good as normalize",
+              measured="DeePS - DeePS, normalize, mean over sigma",
+              effect="difference", methods=("deeps", "deeps-normalize"), settings="all",
+              claimed=(">=", 0.0)),
+    ],
+    "randomized-cartpole": [
+        Claim("DeePS +53.5% over SAC on average",
+              measured="DeePS / SAC - 1, means over sigma, %",
+              effect="relative %", methods=("deeps", "sac"), settings="all", claimed=(">", 0.0),
+              paper="+53.5%"),
+        Claim("DeePS +79.0% over DBC on average",
+              measured="DeePS / DBC - 1, means over sigma, %",
+              effect="relative %", methods=("deeps", "dbc"), settings="all", claimed=(">", 0.0),
+              paper="+79.0%"),
+        Claim("DBC marginally ahead of DeePS at sigma = 0",
+              measured="DBC - DeePS at sigma = 0",
+              effect="difference", methods=("dbc", "deeps"), settings="zero", claimed=(">", 0.0)),
+    ],
+    "crossing": [
+        Claim("DeePS 0.403 on test",
+              measured="DeePS's test return",
+              effect="mean", methods=("deeps",), settings="all", claimed=("=", 0.403),
+              metric="final_test_return", paper="0.403"),
+        Claim("DeePS above PPO, DBC and RAPID on test",
+              measured="DeePS - best of PPO, DBC, RAPID, test",
+              effect="lead", methods=("deeps", "ppo", "dbc", "rapid"), settings="all",
+              claimed=(">", 0.0), metric="final_test_return", paper="0.403 vs 0.224, 0.224, 0.202"),
+        Claim("DBC best on train",
+              measured="DBC - best of PPO, RAPID, DeePS, train",
+              effect="lead", methods=("dbc", "ppo", "rapid", "deeps"), settings="all",
+              claimed=(">", 0.0), metric="final_train_return"),
+    ],
+}
+# fmt: on
+
+
+def claim_settings(claim: Claim, runs: list[dict]) -> list[Optional[float]]:
+    """The noise levels (crossing: [None]) the claim's effect is measured at: those of its
+    `settings` where every one of its methods has runs."""
+    noises = {r["noise"] for r in runs}
+    common = sorted(
+        n for n in noises if all(len(final_scores(runs, m, claim.metric, n)) for m in claim.methods)
+    )
+    if claim.settings == "zero":
+        return [n for n in common if n == 0.0]
+    if claim.settings == "noisy":
+        return [n for n in common if n > 0.0]
+    if claim.settings == "zero and largest":
+        return [0.0, common[-1]] if 0.0 in common and common[-1] > 0.0 else []
+    return common
+
+
+def judge(claimed: tuple[str, float], low: float, high: float) -> str:
+    """holds: the interval lies on the claimed side (contains the claimed value); does not hold:
+    it lies on the other side (excludes the value); inconclusive: it straddles the boundary."""
+    side, value = claimed
+    if side == "=":
+        return "holds" if low <= value <= high else "does not hold"
+    on_claimed_side = {">": np.greater, ">=": np.greater_equal, "<": np.less}[side]
+    ends_inside = [bool(on_claimed_side(end, value)) for end in (low, high)]
+    return "holds" if all(ends_inside) else "inconclusive" if any(ends_inside) else "does not hold"
+
+
+def measure_claim(claim: Claim, runs: list[dict]) -> dict:
+    """The claim's effect, its 95% interval, the runs of each cell, and the verdict."""
+    settings = claim_settings(claim, runs)
+    if not settings:
+        return {"settings": [], "counts": {}, "verdict": "inconclusive (no runs)"}
+    cells = [final_scores(runs, m, claim.metric, n) for m in claim.methods for n in settings]
+
+    def statistic(*matrices):
+        means = np.array([m.mean() for m in matrices]).reshape(len(claim.methods), len(settings))
+        return np.array([EFFECTS[claim.effect](list(means))])
+
+    point, low, high = (float(v[0]) for v in stratified_bootstrap(cells, statistic))
+    counts = {
+        m: [len(cells[i * len(settings) + j]) for j in range(len(settings))]
+        for i, m in enumerate(claim.methods)
+    }
+    fewest = min(len(c) for c in cells)
+    verdict = judge(claim.claimed, low, high)
+    if fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
+        verdict = (
+            f"inconclusive ({fewest} run{'s' * (fewest > 1)} in a cell; the interval: {verdict})"
+        )
+    return {
+        "settings": settings,
+        "counts": counts,
+        "effect": (point, low, high),
+        "verdict": verdict,
+    }
+
+
+def format_verdicts(experiment: str, runs: list[dict]) -> str:
+    """One row per paper claim: the effect measured, its 95% interval, and the verdict."""
+    lines = [
+        "| paper's claim | effect measured | sigma | runs per cell | effect | 95% CI | claimed "
+        "| paper | verdict |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    if not CLAIMS.get(experiment):  # the project's own experiments
+        return "No claim of the paper concerns this experiment."
+    for claim in CLAIMS[experiment]:
+        result = measure_claim(claim, runs)
+        digits = 3 if experiment == "crossing" else 1
+        unit = "%" if claim.effect == "relative %" else ""
+        effect, interval = "–", "–"
+        if "effect" in result:
+            point, low, high = result["effect"]
+            effect = f"{point:.{digits}f}{unit}"
+            interval = f"[{low:.{digits}f}, {high:.{digits}f}]{unit}"
+        sigma = (
+            "–" if result["settings"] in ([], [None]) else ", ".join(map(str, result["settings"]))
+        )
+        counts = ", ".join(
+            f"{METHODS[experiment][m][0]} {'/'.join(map(str, c))}"
+            for m, c in result["counts"].items()
+        )
+        side, value = claim.claimed
+        lines.append(
+            f"| {claim.text} | {claim.measured} | {sigma} | {counts or '–'} | {effect} | {interval} "
+            f"| {side} {value:g}{unit} | {claim.paper or '–'} | {result['verdict']} |"
+        )
     return "\n".join(lines)
 
 
@@ -416,6 +1022,67 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     return fig
 
 
+PAPER_TEST_LAYOUTS = ("12", "13", "14")  # envs.TEST_LAYOUTS, as summary.json's keys
+
+
+def format_layout_success(runs: list[dict]) -> str:
+    """Success rate (return > 0) per unseen crossing layout and method at the end of the runs:
+    sampled actions (mean over episodes and seeds) / greedy (fraction of seeds)."""
+    runs = [r for r in runs if "unseen_layout_success" in r["summary"]]
+    methods = [m for m in METHODS["crossing"] if any(r["method"] == m for r in runs)]
+    if not methods:
+        return "No run has the unseen-layout evaluation."
+    layouts = list(runs[0]["summary"]["unseen_layout_success"])
+    lines = [
+        "| layout | " + " | ".join(METHODS["crossing"][m][0] for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for k in layouts:
+        cells = []
+        for m in methods:
+            mine = [r["summary"] for r in runs if r["method"] == m]
+            sampled = np.mean([s["unseen_layout_success"][k] for s in mine])
+            greedy = np.mean([s["unseen_layout_success_greedy"][k] for s in mine])
+            cells.append(f"{sampled:.2f} / {greedy:.2f}")
+        test = " (test)" if k in PAPER_TEST_LAYOUTS else ""
+        lines.append(f"| {k}{test} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def plot_frontier(runs: list[dict], out_png: Path) -> None:
+    """Final evaluation return against the noise sigma, one line per method (mean and each seed's
+    run); the 32-dimension methods are single points at their sigma."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS["noise-frontier"])}
+    for m, (label, _, _) in METHODS["noise-frontier"].items():
+        mine = [r for r in runs if r["method"] == m]
+        if not mine:
+            continue
+        noises = sorted({r["noise"] for r in mine})
+        finals = [
+            [r["summary"]["metrics"]["final_eval_return"] for r in mine if r["noise"] == n]
+            for n in noises
+        ]
+        marker = "s" if m.endswith("-32d") else "o"
+        ax.plot(noises, [np.mean(f) for f in finals], marker=marker, color=colors[m], label=label)
+        for n, f in zip(noises, finals):
+            ax.scatter([n] * len(f), f, color=colors[m], alpha=0.3, s=12, marker=marker)
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("noise sigma (8 noise dimensions; squares: 32)")
+    ax.set_ylabel("final evaluation return")
+    ax.set_ylim(0, 205)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    plt.close(fig)
+
+
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
@@ -425,6 +1092,70 @@ def format_code_versions(runs: list[dict]) -> str:
         for v, n in sorted(counts.items(), key=lambda item: (-item[1], item[0]))
     )
     return f"Code versions (git commit of each run): {listed}."
+
+
+def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) -> list[str]:
+    """The report's rliable statistics, probability of improvement, performance profile and
+    verdicts per paper claim, with the text that says how they are computed."""
+    scale = (
+        "crossing returns as they are (already in [0, 1])"
+        if experiment == "crossing"
+        else f"cart-pole returns divided by their maximum, {CARTPOLE_MAX_RETURN:g}"
+    )
+    bootstrap = (
+        f"95% stratified-bootstrap intervals (rliable, percentile method, {BOOTSTRAP_REPS} "
+        f"resamples of the runs within each cell, seed {BOOTSTRAP_SEED})"
+    )
+    _, profile_levels = profile_settings(experiment, runs)
+    profile_over = (
+        "the Test column"
+        if experiment == "crossing"
+        else "noise levels "
+        + "; ".join(
+            f"{METHODS[experiment][m][0]} {', '.join(map(str, levels))}"
+            for m, levels in profile_levels.items()
+        )
+    )
+    return [
+        "## Statistics",
+        f"Interquartile mean and mean of the final scores, normalized to [0, 1] ({scale}), "
+        f"with {bootstrap}. "
+        + (
+            "The all-sigma column pools a method's noise levels as tasks (IQM of all its runs, "
+            "mean of the levels' means). "
+            if experiment != "crossing"
+            else ""
+        )
+        + "The runs column: the number of runs (seeds) of each column's cell.",
+        format_statistics(experiment, runs),
+        "Probability of improvement of DeePS over each other method: the chance that a DeePS "
+        "run scores higher than a run of X on the same task, ties counting half, averaged over "
+        + (
+            "the tasks (each score column on its own)"
+            if experiment == "crossing"
+            else "the noise levels where both have runs"
+        )
+        + f", with {bootstrap}.",
+        format_improvement(experiment, runs),
+        f"Performance profile ({out_profile.name}): the fraction of each method's runs whose "
+        f"normalized final score exceeds tau, with its 95% band, over {profile_over}.",
+        f"![performance profile]({out_profile.name})",
+        "## The paper's claims",
+        "The effect of each claim is computed from the cells' mean final returns (not normalized),"
+        f" its interval from the same bootstrap. Verdict: holds when the 95% interval lies "
+        "entirely on the claimed side (a claimed value: the interval contains it); does not hold "
+        "when it lies entirely on the other side (excludes the value); inconclusive when it "
+        f"straddles the boundary, when a cell has fewer than {MIN_RUNS_FOR_VERDICT} runs (the "
+        "interval lies within the range of the runs, and the range of n runs covers their "
+        "median with probability 1 - 2 * 0.5^n only: 50% for 2 runs, 75% for 3), or when a "
+        "method has no runs at the claim's settings. Only noise levels where all the claim's methods have runs count."
+        + (
+            f" Optimal: a mean return of at least {OPTIMAL_RETURN:g}."
+            if experiment == "sparse-cartpole"
+            else ""
+        ),
+        format_verdicts(experiment, runs),
+    ]
 
 
 def write_report(
@@ -445,7 +1176,11 @@ def write_report(
             + ("" if total_timesteps is None else f" with __steps{total_timesteps}")
         )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
+    out_profile = Path(out_dir) / f"{experiment}_profile.png"
     plot_curves(experiment, runs, out_png)
+    plot_profile(experiment, runs, out_profile)
+    if experiment == "noise-frontier":
+        plot_frontier(runs, out_png.with_name(f"{experiment}-frontier.png"))
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -453,18 +1188,158 @@ def write_report(
             f"{len(runs)} finished runs under `{Path(root) / experiment}`, "
             f"{'/'.join(map(str, steps))} environment steps each. Cells: mean (std) over seeds of "
             + (
-                "the mean return of the last 100 training episodes (Train) and of 30 test "
-                "episodes, 10 per unseen layout (Test)."
+                "the mean return of the last 100 training episodes (Train), of 30 test "
+                "episodes, 10 per test layout (Test, the paper's metric), and of the 32 layouts "
+                "outside training: 10 sampled episodes each (Unseen 32) and one with the most "
+                "likely action (Unseen 32 greedy); – where a run predates that evaluation."
                 if experiment == "crossing"
                 else "the final evaluation's mean return over 10 episodes (dense reward, max 200)."
             )
             + " Best mean per column in bold.",
             format_table(experiment, runs),
-            "Interquartile mean over all runs (stratified bootstrap over settings, 2000 resamples):",
-            format_iqm(experiment, runs),
             f"Paper's reported result: {PAPER_RESULTS[experiment]}",
             format_code_versions(runs),
             f"![curves]({out_png.name})",
+        ]
+        + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])
+        + statistics_sections(experiment, runs, out_profile)
+        + (
+            [
+                "Success rate per layout outside training at the end of the runs (the 32 layouts "
+                "of `envs.ALL_UNSEEN_LAYOUTS`, named by their first reset seed), sampled actions "
+                "(10 episodes per layout, mean over seeds) / most likely action (fraction of seeds):",
+                format_layout_success(runs),
+            ]
+            if experiment == "crossing"
+            else []
+        )
+    )
+    out_md.write_text(text + "\n")
+    print(f"wrote {out_md}, {out_png} and {out_profile}")
+    return out_md
+
+
+# ---------------------------------------------------------------------------------------------
+# The metric's diagnostics (DBC and DeePS): what each loss term pulls on the encoder, and the
+# learned distance against its target, over training
+# ---------------------------------------------------------------------------------------------
+
+DIAGNOSTIC_PREFIXES = ("grad_norms/", "metric/")
+CURVE_FILE = "diagnostics_curve.json"
+
+
+def diagnostics_curve(run_path: Path, points: int = 100) -> dict[str, list[list[float]]]:
+    """Each diagnostic tag of a run's event file as at most `points` [step, median] pairs: the
+    median of consecutive logged values, so a curve fits in a small file beside summary.json."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    curves = {}
+    for tag in acc.Tags()["scalars"]:
+        if not tag.startswith(DIAGNOSTIC_PREFIXES):
+            continue
+        events = acc.Scalars(tag)
+        chunks = np.array_split(np.arange(len(events)), min(points, len(events)))
+        curves[tag] = [
+            [events[c[-1]].step, float(np.median([events[i].value for i in c]))] for c in chunks
+        ]
+    return curves
+
+
+def load_diagnostics_curve(run: dict) -> dict[str, np.ndarray]:
+    """The run's diagnostics curve: from its event file (and saved beside summary.json), or
+    from the saved file where no event file is left."""
+    path = run["path"] / CURVE_FILE
+    if list(run["path"].glob("events.out.tfevents.*")):
+        curves = diagnostics_curve(run["path"])
+        if curves:
+            path.write_text(json.dumps(curves))
+    if not path.exists():
+        return {}
+    return {tag: np.array(points) for tag, points in json.loads(path.read_text()).items()}
+
+
+def format_diagnostics(runs: list[dict]) -> str:
+    """Per run, the second-half medians that summary.json keeps: each term's gradient norm on the
+    encoder, the metric's over the forward model's, and the learned distance against its target."""
+    lines = [
+        "| run | metric grad | model grad | RL grad | metric / model | learned distance "
+        "| target | policy or reward distance | embedding std |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        d = run["summary"].get("diagnostics", {})
+        metric_grad = d.get("grad_norms/deeps_loss", d.get("grad_norms/bisim_loss"))
+        model_grad = d.get("grad_norms/transition_loss")
+        distance = d.get("metric/policy_distance", d.get("metric/reward_distance"))
+        ratio = metric_grad / model_grad if metric_grad is not None and model_grad else None
+        cells = [
+            metric_grad,
+            model_grad,
+            d.get("grad_norms/rl_loss"),
+            ratio,
+            d.get("metric/learned_distance"),
+            d.get("metric/target"),
+            distance,
+            d.get("metric/embedding_std"),
+        ]
+        text = ["–" if v is None else f"{v:.3g}" for v in cells]
+        lines.append(f"| {run['path'].name} | " + " | ".join(text) + " |")
+    return "\n".join(lines)
+
+
+def plot_diagnostics(runs: list[dict], out_png: Path) -> None:
+    """One column per run: gradient norms per term (log scale), then learned distance, target,
+    policy distance and embedding spread, over training."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = [load_diagnostics_curve(r) for r in runs]
+    fig, axes = plt.subplots(2, len(runs), figsize=(4 * len(runs), 6), squeeze=False)
+    for col, (run, curve) in enumerate(zip(runs, curves)):
+        top, bottom = axes[0][col], axes[1][col]
+        for tag, points in sorted(curve.items()):
+            ax = top if tag.startswith("grad_norms/") else bottom
+            ax.plot(points[:, 0], points[:, 1], label=tag.split("/", 1)[1], linewidth=1)
+        top.set_yscale("log")
+        top.set_title(run["path"].name, fontsize=8)
+        top.set_ylabel("gradient norm on the encoder")
+        bottom.set_ylabel("batch mean")
+        bottom.set_xlabel("environment steps")
+        for ax in (top, bottom):
+            if ax.lines:
+                ax.legend(fontsize=6)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+
+
+def write_diagnostics_report(
+    experiment: str, root: str = "bench_runs", out_dir: str = "results"
+) -> Path:
+    """results/<experiment>-metric.md and .png: the diagnostics of every run that has them."""
+    runs = [r for r in load_runs(experiment, root) if r["summary"].get("diagnostics")]
+    if not runs:
+        raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
+    out_md = Path(out_dir) / f"{experiment}-metric.md"
+    out_png = out_md.with_suffix(".png")
+    plot_diagnostics(runs, out_png)
+    text = "\n\n".join(
+        [
+            f"# {experiment}: the metric's diagnostics",
+            "Medians over the second half of each run (summary.json's `diagnostics`). Gradient "
+            "norms are of each loss term as weighted in the total loss, on the encoder's "
+            "parameters; the metric is DeePS's or DBC's loss, the model the forward-model loss, "
+            "RL the critic (SAC) or PPO loss. Distances are batch means; the embedding std is "
+            "the spread of the metric's embedding (psi(phi(s)) for DeePS, phi(s) for DBC) across "
+            "the batch, averaged over its dimensions.",
+            format_diagnostics(runs),
+            format_code_versions(runs),
+            f"![diagnostics]({out_png.name})",
         ]
     )
     out_md.write_text(text + "\n")
@@ -494,6 +1369,22 @@ class Run:
     """first seed (to split seeds over machines)"""
     dry_run: bool = False
     """print the commands of the grid and exit"""
+    launcher: Literal["local", "slurm"] = "local"
+    """local: a pool of `workers` processes here; slurm: one Slurm job array (via submitit)"""
+    wait: bool = False
+    """slurm: wait for the jobs to end, then list the failed runs"""
+    slurm_partition: Optional[str] = None
+    """slurm: the partition (default: the cluster's default partition)"""
+    slurm_time: int = 1440
+    """slurm: time limit of each run's job, in minutes"""
+    slurm_cpus_per_task: int = 1
+    """slurm: CPUs of each run's job (its torch threads)"""
+    slurm_mem: Optional[str] = None
+    """slurm: memory of each run's job, e.g. 4G (default: the cluster's default)"""
+    slurm_array_parallelism: Optional[int] = None
+    """slurm: at most this many runs of the array at once (default: submitit's, 256)"""
+    slurm_additional: tuple[str, ...] = ()
+    """slurm: other sbatch options as key=value items, e.g. account=myproject qos=low"""
 
 
 @dataclass
@@ -508,6 +1399,18 @@ class Report:
     """where results/<experiment>.md and .png go"""
     total_timesteps: Optional[int] = None
     """report the `run --total-timesteps N` sweep instead of the full-length runs"""
+
+
+@dataclass
+class Diagnostics:
+    """Tabulate and plot the metric's diagnostics of an experiment's DBC and DeePS runs."""
+
+    experiment: Experiment
+    """which of the paper's experiments"""
+    root: str = "bench_runs"
+    """where the run folders are (each run's curve is saved beside its summary.json)"""
+    out_dir: str = "results"
+    """where results/<experiment>-metric.md and .png go"""
 
 
 @dataclass
@@ -593,10 +1496,39 @@ def measure_speed(cmd: Speed) -> Path:
     return out
 
 
+def launch_on_slurm(cmd: Run, jobs: list[Job], argv: list[str]) -> int:
+    """`run --launcher slurm`: submits the grid; without --wait, says how to follow it."""
+    try:
+        parameters = slurm_parameters(cmd)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    executor = make_slurm_executor(slurm_folder(jobs[0]) / "submitit", parameters)
+    threads = cmd.slurm_cpus_per_task
+    result = submit_grid(jobs, executor, threads, cmd.wait, squeue_states, SLURM_POLL_SECONDS)
+    if cmd.wait:
+        return 1 if result["failed"] else 0
+    benchmark = ["python", os.path.relpath(PROJECT_DIR / "benchmark.py")]
+    wait = [*benchmark, *argv, "--wait"]
+    report = [*benchmark, "report", "--experiment", cmd.experiment, "--root", cmd.root]
+    if cmd.total_timesteps is not None:
+        report += ["--total-timesteps", str(cmd.total_timesteps)]
+    print(
+        f"progress: squeue -u $USER; logs: {jobs[0].log_path.parent}/\n"
+        f"wait for the jobs and list the failed runs (submits nothing while they are queued):\n"
+        f"  {shlex.join(wait)}\n"
+        f"then tabulate and plot:\n  {shlex.join(report)}"
+    )
+    return 0
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     cmd = tyro.extras.subcommand_cli_from_dict(
-        {"run": Run, "report": Report, "speed": Speed}, args=argv
+        {"run": Run, "report": Report, "diagnostics": Diagnostics, "speed": Speed}, args=argv
     )
+    if isinstance(cmd, Diagnostics):
+        write_diagnostics_report(cmd.experiment, cmd.root, cmd.out_dir)
+        return 0
     if isinstance(cmd, Report):
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
@@ -616,10 +1548,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if cmd.workers < 1 and cmd.launcher == "local":
+        print(f"error: --workers must be >= 1, got {cmd.workers}", file=sys.stderr)
+        return 2
     if cmd.dry_run:
         for job in jobs:
             print(" ".join(["python", *job.command[1:]]))
         return 0
+    if cmd.launcher == "slurm":
+        return launch_on_slurm(cmd, jobs, argv if argv is not None else sys.argv[1:])
     result = run_grid(jobs, cmd.workers)
     return 1 if result["failed"] else 0
 

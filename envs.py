@@ -158,6 +158,14 @@ CROSSING_ID = "MiniGrid-SimpleCrossingS9N1-v0"
 # A layout is fixed by the reset seed; seeds 10 and 11 repeat the layouts of 2 and 0.
 TRAIN_LAYOUTS: tuple[int, ...] = tuple(range(10))
 TEST_LAYOUTS: tuple[int, ...] = (12, 13, 14)
+# The environment has 42 distinct layouts (grid, agent start and direction) over reset seeds
+# 0-2999; these are the 32 outside training, each named by the first seed that makes it, the
+# paper's 3 test layouts among them. tests/test_envs.py derives them by enumeration.
+ALL_UNSEEN_LAYOUTS: tuple[int, ...] = (
+    *range(12, 20),
+    *(21, 23, 24, 25, 27, 29, 31, 32, 34, 36, 39, 44, 47, 54, 57, 75, 77, 82, 88, 92),
+    *(107, 113, 127, 163),
+)
 CROSSING_OBS_DIM = 7 * 7 * 3
 
 
@@ -227,6 +235,28 @@ def layout_fingerprint(env: gym.Env) -> bytes:
         + bytes(int(v) for v in base.agent_pos)
         + bytes([int(base.agent_dir)])
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation seeds
+# ---------------------------------------------------------------------------------------------
+
+EVAL_SEED_BASE = 10**9  # above any run seed, so no evaluation shares a training env's seed
+
+
+def eval_seed(run_seed: int, eval_index: int, episodes: int, stream: int = 0) -> int:
+    """First seed of an evaluation's `episodes` consecutive seeds (env i gets seed + i).
+
+    Disjoint across runs (run seeds 0-999), across a run's evaluations, and across its
+    evaluation streams (test and unseen layouts) while eval_index * episodes < 100,000.
+    """
+    if not (0 <= run_seed < 1000 and 0 <= stream < 10 and 0 <= eval_index * episodes < 10**5):
+        raise ValueError(
+            f"eval_seed needs 0 <= run_seed < 1000, 0 <= stream < 10 and fewer than 100,000 "
+            f"evaluation episodes, got run_seed={run_seed}, stream={stream}, "
+            f"eval_index={eval_index}, episodes={episodes}"
+        )
+    return EVAL_SEED_BASE + 10**6 * run_seed + 10**5 * stream + episodes * eval_index
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Tests of benchmark.py (SPEC section 10): the three experiments' grids and their command lines
 (each parsed by its script's own ``Args``), the dry run, the sweep runner (resume, failures,
-logs, one thread per run), the statistics (IQM, stratified bootstrap), the run-folder parser,
-and the report of a tiny sweep of real runs."""
+logs, one thread per run), the run-folder parser, and the report of a tiny sweep of real runs
+(the report's statistics: tests/test_report_stats.py)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,27 @@ import itertools
 import json
 import shlex
 import shutil
-import struct
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import tyro
-from conftest import NOISE, REPO_ROOT, SAC, TOTAL_STEPS, run_tiny
+from conftest import (
+    DEEPS,
+    NOISE,
+    REPO_ROOT,
+    SAC,
+    SMALL_MODEL,
+    TOTAL_STEPS,
+    assert_plot_image,
+    read_scalars,
+    run_tiny,
+)
 
 import benchmark
-from benchmark import Job, build_grid, iqm, load_runs, run_grid, run_job, stratified_bootstrap_ci
+import envs
+from benchmark import Job, build_grid, load_runs, run_grid, run_job
 
 NOISES = (0.0, 0.1, 0.2, 0.5, 1.0)
 RANDOMIZED = (
@@ -68,6 +78,9 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             ("--deeps-coef", "0"),
             {**NO_IR, "latent_constraint": "projection", "deeps_coef": 0.0},
         ),
+        "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0}),
+        "dbc-alpha1": ("dbc_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
+        "deeps-alpha1": ("deeps_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
     },
     "randomized-cartpole": {
         "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
@@ -90,8 +103,37 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
         "deeps": ("deeps_ppo_crossing.py", (), {}),
         "deeps-model-only": ("deeps_ppo_crossing.py", ("--deeps-coef", "0"), {"deeps_coef": 0.0}),
     },
+    "noise-frontier": {
+        "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"sparsity": 0.01}),
+        "deeps-alpha1": ("deeps_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0}),
+        "deeps": ("deeps_sac.py", (), {"init_alpha": 0.01, "noise_dims": 8}),
+        "sac-alpha1-32d": (
+            "sac_continuous_cartpole.py",
+            ("--init-alpha", "1.0", "--noise-dims", "32"),
+            {"init_alpha": 1.0, "noise_dims": 32},
+        ),
+        "deeps-alpha1-32d": (
+            "deeps_sac.py",
+            ("--init-alpha", "1.0", "--noise-dims", "32"),
+            {"init_alpha": 1.0, "noise_dims": 32},
+        ),
+        "deeps-32d": ("deeps_sac.py", ("--noise-dims", "32"), {"noise_dims": 32}),
+    },
 }
-SETTINGS = {"sparse-cartpole": NOISES, "randomized-cartpole": NOISES, "crossing": (None,)}
+SETTINGS = {
+    "sparse-cartpole": NOISES,
+    "randomized-cartpole": NOISES,
+    "crossing": (None,),
+    "noise-frontier": (1.0, 2.0, 4.0),
+}
+# Methods that run at some settings only: the 32-dimension frontier at sigma = 1.
+ONLY_AT = {
+    ("noise-frontier", m): (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")
+}
+
+
+def settings_of(experiment: str, method: str) -> tuple:
+    return ONLY_AT.get((experiment, method), SETTINGS[experiment])
 
 
 def options(tokens) -> dict[str, str | None]:
@@ -149,11 +191,14 @@ def check_job(job: Job, experiment: str, root: Path, steps=None, python=sys.exec
 @pytest.mark.parametrize("experiment", list(GRIDS))
 def test_grid_is_methods_by_settings_by_seeds(experiment, seeds, tmp_path):
     jobs = build_grid(experiment, seeds, root=str(tmp_path), python="my-python")
-    methods, settings = GRIDS[experiment], SETTINGS[experiment]
-    assert len(jobs) == len(methods) * len(settings) * seeds
-    assert {(j.method, j.noise, j.seed) for j in jobs} == set(
-        itertools.product(methods, settings, range(1, seeds + 1))
-    )
+    expected = {
+        (m, n, s)
+        for m in GRIDS[experiment]
+        for n in settings_of(experiment, m)
+        for s in range(1, seeds + 1)
+    }
+    assert len(jobs) == len(expected)
+    assert {(j.method, j.noise, j.seed) for j in jobs} == expected
     for field in ("name", "run_path", "log_path"):
         assert len({getattr(j, field) for j in jobs}) == len(jobs), field
     for job in jobs:
@@ -400,82 +445,6 @@ def test_run_job_uses_one_thread_and_the_cwd(code, tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics
-# ---------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(
-    "scores, expected",
-    [
-        ([1, 2, 3, 4, 5, 6, 7, 8], 4.5),  # the mean of 3, 4, 5, 6
-        ([8, 1, 7, 2, 6, 3, 5, 4], 4.5),  # order does not matter
-        ([1, 2, 3, 4, 5, 6, 7, 1000], 4.5),  # robust to an outlier
-        ([[1, 2, 3, 4], [5, 6, 7, 8]], 4.5),  # flattened
-        ([3.25] * 7, 3.25),
-    ],
-)
-def test_iqm(scores, expected):
-    assert iqm(np.array(scores)) == pytest.approx(expected)
-
-
-def random_tasks(seed: int = 0) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return [rng.normal(0, 1, 10), rng.normal(100, 20, 6), rng.normal(50, 5, 8)]
-
-
-def test_bootstrap_interval_contains_the_point_and_is_deterministic():
-    tasks = random_tasks()
-    point, low, high = stratified_bootstrap_ci(tasks, reps=500, seed=3)
-    assert point == pytest.approx(iqm(np.concatenate(tasks)))
-    assert low <= point <= high and low < high
-    assert stratified_bootstrap_ci(tasks, reps=500, seed=3) == (point, low, high)
-    assert stratified_bootstrap_ci(tasks, reps=500, seed=4) != (point, low, high)
-    _, low50, high50 = stratified_bootstrap_ci(tasks, reps=500, confidence=0.5, seed=3)
-    assert low <= low50 < high50 <= high
-
-
-@pytest.mark.parametrize(
-    "tasks, expected",
-    [
-        ([[2.5, 2.5, 2.5]], 2.5),  # constant data
-        ([[], [2.5, 2.5]], 2.5),  # an empty task is dropped
-        # Two tasks of very different scale: resampled within each task, every resample holds
-        # four 0s and four 100s (IQM 50); an unstratified bootstrap would mix them.
-        ([[0.0] * 4, [100.0] * 4], 50.0),
-    ],
-)
-def test_bootstrap_collapses_when_every_stratified_resample_is_the_same(tasks, expected):
-    point, low, high = stratified_bootstrap_ci([np.array(t) for t in tasks], reps=300)
-    assert (point, low, high) == pytest.approx((expected, expected, expected))
-
-
-def test_bootstrap_resamples_within_tasks():
-    """Against a hand-rolled stratified bootstrap, with an IQM written out (sort, drop a
-    quarter each side), and narrower than an unstratified bootstrap of the pooled runs."""
-    tasks = random_tasks(1)
-    reps, seed = 400, 5
-
-    def my_iqm(x):
-        x = np.sort(x)
-        k = len(x) // 4
-        return x[k : len(x) - k].mean()
-
-    rng = np.random.default_rng(seed)
-    samples = [
-        my_iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in tasks]))
-        for _ in range(reps)
-    ]
-    point, low, high = stratified_bootstrap_ci(tasks, reps=reps, seed=seed)
-    assert (low, high) == pytest.approx(tuple(np.quantile(samples, [0.025, 0.975])))
-
-    pooled = np.concatenate(tasks)
-    rng = np.random.default_rng(seed)
-    unstratified = [my_iqm(pooled[rng.integers(0, len(pooled), len(pooled))]) for _ in range(reps)]
-    u_low, u_high = np.quantile(unstratified, [0.025, 0.975])
-    assert high - low < 0.8 * (u_high - u_low)
-
-
-# ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
 
@@ -593,28 +562,23 @@ def test_code_versions_are_counted_most_common_first():
 
 
 def test_report_iqm(sweep):
+    """The IQM row of SAC: normalized returns (over 200), two runs so nothing is trimmed, the
+    interval within the runs' range; a single noise level, so the pooled column agrees."""
     text = sweep["md"].read_text()
-    iqm_section = text[text.index("Interquartile mean") :]
-    label, metric, point, ci, runs = table_row(iqm_section, "SAC")
-    returns = [s["metrics"]["final_eval_return"] for s in sweep["sac"]]
-    assert (label, metric, runs) == ("SAC", "Return", "2")
-    assert point == f"{np.mean(returns):.3f}"  # two runs: nothing is trimmed
-    low, high = (float(x) for x in ci.strip("[]").split(","))
-    assert min(returns) - 1e-3 <= low <= float(point) <= high <= max(returns) + 1e-3
+    iqm_section = text[text.index("IQM:") : text.index("Mean:")]
+    assert table_row(iqm_section, "method") == ["method", f"sigma = {NOISE}", "all sigma", "runs"]
+    label, cell, pooled, runs = table_row(iqm_section, "SAC")
+    scores = np.array([s["metrics"]["final_eval_return"] for s in sweep["sac"]]) / 200
+    assert (label, runs, pooled) == ("SAC", "2", cell)
+    shown_point, interval = cell.split(" [")
+    low, high = (float(x) for x in interval.rstrip("]").split(", "))
+    assert shown_point == f"{scores.mean():.3f}"
+    point = float(shown_point)
+    assert scores.min() - 1e-3 <= low <= point <= high <= scores.max() + 1e-3
 
 
 def test_report_plot(sweep):
-    png = sweep["out_dir"] / "randomized-cartpole.png"
-    data = png.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000
-    width, height = struct.unpack(">II", data[16:24])
-    assert width >= 300 and height >= 200
-    from matplotlib import image
-
-    pixels = image.imread(png)[..., :3]
-    colored = pixels.max(axis=-1) - pixels.min(axis=-1) > 0.1  # not white, gray or black
-    # the curves (and band) cross the panel; the legend alone would cover a few columns
-    assert colored.any(axis=0).sum() > width / 2
+    assert_plot_image(sweep["out_dir"] / "randomized-cartpole.png")
 
 
 def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):
@@ -714,3 +678,124 @@ def test_curves_fall_back_to_the_summary_without_event_files(tmp_path):
     steps, values = benchmark.run_curve(run, "charts/train_return")
     np.testing.assert_array_equal(values, [0.5])
     assert len(benchmark.run_curve({"path": tmp_path, "summary": {}}, "eval/test_return")[0]) == 0
+
+
+def crossing_summary(train, test, unseen=None) -> dict:
+    """A crossing summary.json; ``unseen`` = (sampled, greedy) per-layout success, or None for a
+    run from before the unseen-layout evaluation."""
+    metrics = {"final_train_return": train, "final_test_return": test}
+    summary = {"metrics": metrics, "sps": 100.0, "code_version": "abc", "args": {}}
+    summary["args"]["total_timesteps"] = 1000
+    summary["eval_curve"], summary["train_curve"] = [[1000, test]], [[1000, train]]
+    if unseen is not None:
+        sampled, greedy = unseen
+        layouts = [str(k) for k in envs.ALL_UNSEEN_LAYOUTS]
+        summary["unseen_layout_success"] = dict(zip(layouts, sampled))
+        summary["unseen_layout_success_greedy"] = dict(zip(layouts, greedy))
+        metrics["final_unseen_return"] = 0.5 * float(np.mean(sampled))
+        metrics["final_unseen_return_greedy"] = 0.5 * float(np.mean(greedy))
+        summary["unseen_curve"] = [[500, 0.1, 0.2], [1000, metrics["final_unseen_return"], 0.4]]
+    return summary
+
+
+def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
+    n = len(envs.ALL_UNSEEN_LAYOUTS)
+    rng = np.random.default_rng(0)
+    unseen = {
+        seed: (rng.random(n).round(1), rng.integers(0, 2, n).astype(float)) for seed in (1, 2)
+    }
+    root = tmp_path / "bench" / "crossing"
+    summaries = {
+        "deeps__seed1": crossing_summary(0.9, 0.3, unseen[1]),
+        "deeps__seed2": crossing_summary(0.8, 0.1, unseen[2]),
+        "ppo__seed1": crossing_summary(0.7, 0.2),  # no unseen evaluation
+    }
+    for name, summary in summaries.items():
+        (root / name).mkdir(parents=True)
+        (root / name / "summary.json").write_text(json.dumps(summary))
+    out = benchmark.write_report("crossing", root=str(tmp_path / "bench"), out_dir=str(tmp_path))
+    text = out.read_text()
+    assert "| method | Train | Test | Unseen 32 | Unseen 32 greedy | seeds | steps/s |" in text
+    sampled_means = [0.5 * unseen[s][0].mean() for s in (1, 2)]
+    assert (
+        table_row(text, "DeePS")[3]
+        == f"**{np.mean(sampled_means):.3f} ({np.std(sampled_means):.3f})**"
+    )
+    assert table_row(text, "PPO")[3:5] == ["–", "–"]
+    details = text[text.index("Success rate per layout") :]
+    assert table_row(details, "layout") == ["layout", "DeePS"]  # PPO's run has no such record
+    for i, k in enumerate(envs.ALL_UNSEEN_LAYOUTS):
+        label = f"{k} (test)" if k in envs.TEST_LAYOUTS else str(k)
+        sampled = (unseen[1][0][i] + unseen[2][0][i]) / 2
+        greedy = (unseen[1][1][i] + unseen[2][1][i]) / 2
+        assert table_row(details, label) == [label, f"{sampled:.2f} / {greedy:.2f}"]
+    run = {"path": tmp_path, "summary": summaries["deeps__seed1"]}
+    steps, values = benchmark.run_curve(run, "eval/unseen_return_greedy")
+    np.testing.assert_array_equal(steps, [500, 1000])
+    np.testing.assert_array_equal(values, [0.2, 0.4])
+
+
+@pytest.mark.parametrize("workers", [0, -1])
+def test_main_rejects_no_workers(workers, capsys, tmp_path):
+    args = ["run", "--experiment", "crossing", "--seeds", "1", "--root", str(tmp_path)]
+    assert benchmark.main([*args, "--workers", str(workers)]) == 2
+    assert f"error: --workers must be >= 1, got {workers}" in capsys.readouterr().err
+    assert not (tmp_path / "crossing").exists()  # nothing ran
+
+
+def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
+    """`diagnostics` tabulates summary.json's medians, saves each run's curve (medians of
+    consecutive logged values) beside it, and works from that file once the events are gone."""
+    run_dir = tmp_path / "bench" / "sparse-cartpole"
+    run = run_tiny(DEEPS, run_dir, f"deeps__noise{NOISE}__seed1", *SMALL_MODEL)
+    out = benchmark.write_diagnostics_report(
+        "sparse-cartpole", str(tmp_path / "bench"), str(tmp_path)
+    )
+    d = run.summary["diagnostics"]
+    row = table_row(out.read_text(), f"deeps__noise{NOISE}__seed1")
+    expected = [
+        d["grad_norms/deeps_loss"],
+        d["grad_norms/transition_loss"],
+        d["grad_norms/rl_loss"],
+        d["grad_norms/deeps_loss"] / d["grad_norms/transition_loss"],
+        d["metric/learned_distance"],
+        d["metric/target"],
+        d["metric/policy_distance"],
+        d["metric/embedding_std"],
+    ]
+    assert row[1:] == [f"{v:.3g}" for v in expected]
+    saved = json.loads((run.path / benchmark.CURVE_FILE).read_text())
+    logged = read_scalars(run.path)["metric/target"]
+    assert len(saved["metric/target"]) == min(100, len(logged))
+    chunks = np.array_split(np.array(logged), len(saved["metric/target"]))
+    expected_curve = [[c[-1][0], np.median(c[:, 1])] for c in chunks]
+    np.testing.assert_allclose(saved["metric/target"], expected_curve, rtol=1e-6)
+    for event_file in run.path.glob("events.out.tfevents.*"):
+        event_file.unlink()
+    reloaded = benchmark.load_diagnostics_curve({"path": run.path})
+    np.testing.assert_allclose(reloaded["metric/target"], expected_curve, rtol=1e-6)
+    assert (tmp_path / "sparse-cartpole-metric.png").stat().st_size > 5_000
+
+
+def test_noise_frontier_report_plots_return_against_noise(tmp_path):
+    root = tmp_path / "bench" / "noise-frontier"
+    finals = {("sac-alpha1", 1.0): 200.0, ("sac-alpha1", 4.0): 10.0, ("deeps-32d", 1.0): 150.0}
+    for (method, noise), final in finals.items():
+        folder = root / f"{method}__noise{noise}__seed1"
+        folder.mkdir(parents=True)
+        summary = {
+            "metrics": {"final_eval_return": final},
+            "eval_curve": [[1000, final]],
+            "sps": 10.0,
+            "code_version": "abc",
+            "args": {"total_timesteps": 1000},
+        }
+        (folder / "summary.json").write_text(json.dumps(summary))
+    out = benchmark.write_report(
+        "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
+    )
+    text = out.read_text()
+    assert "![frontier](noise-frontier-frontier.png)" in text
+    assert table_row(text, "SAC, α₀ = 1")[1:4] == ["**200.0 (0.0)**", "**10.0 (0.0)**", "1"]
+    assert table_row(text, "DeePS, 32 dims")[1:3] == ["150.0 (0.0)", "–"]
+    assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000

@@ -456,6 +456,23 @@ def test_layout_constants():
     assert envs.TEST_LAYOUTS == (12, 13, 14)
 
 
+def test_all_unseen_layouts_are_every_layout_outside_training():
+    """Enumerating reset seeds 0-2999 gives 42 distinct layouts (grid, agent start, direction);
+    ALL_UNSEEN_LAYOUTS is each one outside training, named by its first seed, test layouts too."""
+    env = gym.make(envs.CROSSING_ID)
+    first_seed: dict[bytes, int] = {}
+    for seed in range(3000):
+        env.reset(seed=seed)
+        first_seed.setdefault(envs.layout_fingerprint(env), seed)
+    env.close()
+    assert len(first_seed) == 42
+    train_prints = {p for p, s in first_seed.items() if s in envs.TRAIN_LAYOUTS}
+    assert len(train_prints) == len(envs.TRAIN_LAYOUTS)
+    unseen = sorted(s for p, s in first_seed.items() if p not in train_prints)
+    assert envs.ALL_UNSEEN_LAYOUTS == tuple(unseen)
+    assert len(unseen) == 32 and set(envs.TEST_LAYOUTS) <= set(unseen)
+
+
 def test_all_thirteen_layouts_are_distinct(all_crossing_prints):
     assert sorted(all_crossing_prints) == sorted(ALL_LAYOUTS)
     assert len(set(all_crossing_prints.values())) == 13
@@ -545,3 +562,24 @@ def test_code_version_outside_git_is_none(tmp_path, monkeypatch):
     monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))
     monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))  # no repository above
     assert envs.code_version() is None
+
+
+def test_eval_seeds_are_disjoint_across_runs_evaluations_and_streams():
+    """No two evaluation episodes of a five-seed grid share a seed: the cart-pole's 26
+    evaluations of 10 episodes, the crossing's 31 test evaluations of 30 (stream 0) and 7
+    unseen-layout ones of 320 (stream 1)."""
+    families = {"cart-pole": [(0, 26, 10)], "crossing": [(0, 31, 30), (1, 7, 320)]}
+    for family, streams in families.items():
+        seeds = [
+            envs.eval_seed(run_seed, k, episodes, stream) + i
+            for run_seed in range(1, 6)
+            for stream, evaluations, episodes in streams
+            for k in range(evaluations)
+            for i in range(episodes)
+        ]
+        assert len(seeds) == len(set(seeds)), family
+        assert min(seeds) >= envs.EVAL_SEED_BASE  # far from any training seed
+    with pytest.raises(ValueError, match="run_seed"):
+        envs.eval_seed(1000, 0, 10)
+    with pytest.raises(ValueError, match="100,000"):
+        envs.eval_seed(1, 400, 320)

@@ -362,21 +362,42 @@ def optimizer_params(optimizer) -> set[int]:
     return {id(p) for group in optimizer.param_groups for p in group["params"]}
 
 
+@pytest.fixture(scope="module")
+def thousand_steps(tmp_path_factory):
+    """One 1,000-step run per script (cached), on cart-poles cut by a 12-step time limit."""
+    runs = {}
+    make = envs.make_cartpole
+
+    def short_cartpole(*a, **k):
+        return gym.wrappers.TimeLimit(make(*a, **k).unwrapped, max_episode_steps=12)
+
+    def run(script: str) -> dict:
+        if script not in runs:
+            argv = [
+                *("--total-timesteps", "1000", "--learning-starts", "300", "--batch-size", "4"),
+                *("--feature-dim", "4", "--hidden-dim", "4", "--eval-episodes", "1"),
+                *("--eval-frequency", "1000", "--log-frequency", "500", "--policy-frequency", "3"),
+                *("--lr-decay", "0.5", "--q-lr", "1e-3", "--policy-lr", "2e-3"),
+                *("--alpha-lr", "3e-3", "--no-progress-bar", "--run-name", script),
+                *("--run-dir", str(tmp_path_factory.mktemp("runs"))),
+            ]
+            if script in METHODS:
+                argv += ["--transition-hidden-dim", "4", "--encoder-lr", "4e-3"]
+                argv += ["--decoder-lr", "5e-3"]
+            with pytest.MonkeyPatch.context() as patch:
+                patch.setattr(envs, "make_cartpole", short_cartpole)
+                runs[script] = run_in_process(script, argv)
+        return runs[script]
+
+    return run
+
+
 @by_script()
-def test_optimizers_frequencies_and_learning_rate_decay(script, tmp_path):
+def test_optimizers_frequencies_and_learning_rate_decay(script, thousand_steps):
     """1,000 steps, so the rates decay once (every 1,000 environment steps): each optimizer
     holds its networks' parameters, the critic and representation steps run at every update,
     the actor and alpha every 3rd, and every rate is its flag's value times 0.5."""
-    argv = [
-        *("--total-timesteps", "1000", "--learning-starts", "10", "--batch-size", "4"),
-        *("--feature-dim", "4", "--hidden-dim", "4", "--eval-episodes", "1"),
-        *("--eval-frequency", "1000", "--log-frequency", "500", "--policy-frequency", "3"),
-        *("--lr-decay", "0.5", "--q-lr", "1e-3", "--policy-lr", "2e-3", "--alpha-lr", "3e-3"),
-        *("--no-progress-bar", "--run-name", "r", "--run-dir", str(tmp_path)),
-    ]
-    if script in METHODS:
-        argv += ["--transition-hidden-dim", "4", "--encoder-lr", "4e-3", "--decoder-lr", "5e-3"]
-    ns = run_in_process(script, argv)
+    ns = thousand_steps(script)
     owned = {
         "q_optimizer": (parameters(ns, "encoder", "qf1", "qf2"), 1000, 1e-3),
         "actor_optimizer": (parameters(ns, "actor"), 333, 2e-3),
@@ -395,21 +416,10 @@ def test_optimizers_frequencies_and_learning_rate_decay(script, tmp_path):
 
 
 @by_script()
-def test_time_limit_ends_are_stored_as_not_done(script, tmp_path, monkeypatch):
-    """With an 8-step time limit most episodes are cut by it: the buffer's done flag is 1 exactly
+def test_time_limit_ends_are_stored_as_not_done(script, thousand_steps):
+    """With a 12-step time limit most episodes are cut by it: the buffer's done flag is 1 exactly
     where the stored next state is beyond the cart-pole's termination thresholds."""
-    make = envs.make_cartpole
-
-    def short_cartpole(*a, **k):
-        return gym.wrappers.TimeLimit(make(*a, **k).unwrapped, max_episode_steps=8)
-
-    monkeypatch.setattr(envs, "make_cartpole", short_cartpole)
-    argv = [
-        *("--total-timesteps", "400", "--learning-starts", "20", "--batch-size", "4"),
-        *("--feature-dim", "4", "--hidden-dim", "4", "--eval-episodes", "1"),
-        *("--no-progress-bar", "--run-name", "r", "--run-dir", str(tmp_path)),
-    ]
-    rb = run_in_process(script, argv)["rb"]
+    rb = thousand_steps(script)["rb"]
     state = rb.next_obs[: rb.size, :4]
     theta_limit = envs.NoisySparseCartPoleEnv.theta_threshold_radians
     terminal = (np.abs(state[:, 0]) > 2.4) | (np.abs(state[:, 2]) > theta_limit)

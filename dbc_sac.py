@@ -48,17 +48,19 @@ class Args:
     seed: int = 1
     """seed of the experiment (python, numpy, torch, the envs)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
+    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
     cuda: bool = True
-    """if toggled, a GPU is used when one is present"""
+    """use a GPU when one is present"""
     run_dir: str = "runs"
     """folder that receives the run folder (TensorBoard events, summary.json, models)"""
-    run_name: Optional[str] = None
-    """name of the run folder; default `<env>__<exp_name>__<seed>__<unix time>`"""
+    run_name: str = ""
+    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
     save_model: bool = False
-    """if toggled, the networks' state dicts are saved into the run folder"""
+    """save the networks' state dicts into the run folder"""
     progress_bar: bool = True
-    """if toggled, a progress bar is shown when stderr is a terminal"""
+    """show a progress bar when stderr is a terminal"""
+    torch_threads: int = 0
+    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
 
     # Environment (SPEC 2.1)
     noise: float = 0.0
@@ -68,7 +70,7 @@ class Args:
     sparsity: float = 0.01
     """relative size rho of the rewarded region, in (0, 1]; 1 is the dense cart-pole reward"""
     randomize_rewards: bool = False
-    """if toggled, each rewarded step pays u ~ U(0.5, 1.5) (experiment 2)"""
+    """each rewarded step pays u ~ U(0.5, 1.5) (experiment 2)"""
 
     # Algorithm (SPEC 3)
     total_timesteps: int = 50_000
@@ -96,7 +98,7 @@ class Args:
     init_alpha: float = 0.01
     """initial entropy temperature alpha"""
     autotune: bool = True
-    """if toggled, alpha is tuned towards the target entropy -|A|"""
+    """tune alpha towards the target entropy -|A|"""
     feature_dim: int = 50
     """width of the encoder phi and of its output"""
     hidden_dim: int = 256
@@ -120,7 +122,7 @@ class Args:
     transition_hidden_dim: int = 512
     """hidden width of the forward model and reward decoder"""
     intrinsic_reward: bool = False
-    """if toggled, the stored reward adds coef * min(forward-model error, cap) (never in evaluation)"""
+    """the stored reward adds coef * min(forward-model error, cap) (never in evaluation)"""
     intrinsic_coef: float = 2.0
     """scale of the intrinsic reward (Kemertas & Aumentado-Armstrong 2021)"""
     intrinsic_cap: float = 0.1
@@ -155,6 +157,7 @@ POSITIVE_ARGS = (
 def check_args(args: Args) -> list[str]:
     """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
     rules = {
+        "torch_threads": (lambda v: v >= 0, "be >= 0"),
         "sparsity": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
         "noise": (lambda v: 0.0 <= v < math.inf, "be a finite number >= 0"),
         "noise_dims": (lambda v: v >= 0, "be >= 0"),
@@ -542,6 +545,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     env = make_env(args)
@@ -644,7 +648,10 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: training (a burst of `learning_starts` updates, then 1 per step)
         if global_step >= args.learning_starts:
-            for _ in range(args.learning_starts if global_step == args.learning_starts else 1):
+            burst = args.learning_starts if global_step == args.learning_starts else 1
+            for update in range(burst):
+                if burst > 1 and update % 50 == 0:  # the bar's step count stands still here
+                    progress.set_postfix_str(f"initial updates {update}/{burst}")
                 num_updates += 1
                 log_now = num_updates % args.log_frequency == 0
                 data = rb.sample(args.batch_size)
@@ -736,7 +743,7 @@ if __name__ == "__main__":
                 encoder,
                 actor,
                 eval_envs,
-                args.seed + 100_000 + eval_count * args.eval_episodes,
+                envs.eval_seed(args.seed, eval_count, args.eval_episodes),
                 device,
             )
             eval_count += 1

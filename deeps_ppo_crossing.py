@@ -46,17 +46,19 @@ class Args:
     seed: int = 1
     """seed of the experiment (python, numpy, torch, the envs)"""
     torch_deterministic: bool = True
-    """if toggled, `torch.backends.cudnn.deterministic=True` and deterministic algorithms"""
+    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
     cuda: bool = True
-    """if toggled, a GPU is used when one is present"""
+    """use a GPU when one is present"""
     run_dir: str = "runs"
     """folder that receives the run folder (TensorBoard events, summary.json, models)"""
-    run_name: Optional[str] = None
-    """name of the run folder; default `<env>__<exp_name>__<seed>__<unix time>`"""
+    run_name: str = ""
+    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
     save_model: bool = False
-    """if toggled, the networks' state dicts are saved into the run folder"""
+    """save the networks' state dicts into the run folder"""
     progress_bar: bool = True
-    """if toggled, a progress bar is shown when stderr is a terminal"""
+    """show a progress bar when stderr is a terminal"""
+    torch_threads: int = 0
+    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
 
     # Algorithm (SPEC 6)
     total_timesteps: int = 1_500_000
@@ -76,11 +78,11 @@ class Args:
     update_epochs: int = 4
     """epochs over each rollout"""
     norm_adv: bool = True
-    """if toggled, advantages are normalized per minibatch"""
+    """normalize the advantages per minibatch"""
     clip_coef: float = 0.2
     """surrogate clipping coefficient"""
     clip_vloss: bool = True
-    """if toggled, the value loss is clipped like the policy (CleanRL)"""
+    """clip the value loss like the policy (CleanRL)"""
     ent_coef: float = 0.01
     """entropy bonus coefficient"""
     vf_coef: float = 0.5
@@ -95,7 +97,7 @@ class Args:
     """evaluate on the test layouts every this many steps (and at the end)"""
     eval_episodes_per_layout: int = 10
     """test episodes per test layout, all run as one batched vector env"""
-    unseen_eval_frequency: int = 250_000
+    unseen_eval_frequency: int = 500_000
     """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
     unseen_episodes_per_layout: int = 10
     """sampled-action episodes per unseen layout (one more takes the most likely action)"""
@@ -154,6 +156,7 @@ POSITIVE_ARGS = (
 def check_args(args: Args) -> list[str]:
     """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
     rules = {
+        "torch_threads": (lambda v: v >= 0, "be >= 0"),
         "gamma": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         "gae_lambda": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         "clip_coef": (lambda v: v >= 0.0, "be >= 0"),
@@ -608,6 +611,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
@@ -818,7 +822,8 @@ if __name__ == "__main__":
 
         if global_step >= next_eval or iteration == num_iterations:
             eval_start = time.time()
-            test_returns = evaluate(agent, eval_envs, args.seed + 100_000 + global_step, device)
+            test_seed = envs.eval_seed(args.seed, len(eval_history), eval_envs.num_envs)
+            test_returns = evaluate(agent, eval_envs, test_seed, device)
             eval_time += time.time() - eval_start
             while next_eval <= global_step:
                 next_eval += args.eval_frequency
@@ -831,8 +836,9 @@ if __name__ == "__main__":
             progress.write(f"step {global_step}: train {train_return:.3f}, test {last_test:.3f}")
         if global_step >= next_unseen_eval or iteration == num_iterations:
             eval_start = time.time()
-            unseen_returns = evaluate(agent, unseen_envs, args.seed + 200_000 + global_step, device)
-            greedy_returns = evaluate(agent, greedy_envs, 0, device, greedy=True)
+            unseen_seed = envs.eval_seed(args.seed, len(unseen_history), unseen_envs.num_envs, 1)
+            unseen_returns = evaluate(agent, unseen_envs, unseen_seed, device)
+            greedy_returns = evaluate(agent, greedy_envs, unseen_seed, device, greedy=True)
             unseen_time += time.time() - eval_start
             while next_unseen_eval <= global_step:
                 next_unseen_eval += args.unseen_eval_frequency

@@ -24,6 +24,7 @@ from conftest import (
 
 import dbc_sac
 import deeps_sac
+import envs
 
 
 @pytest.fixture
@@ -245,14 +246,14 @@ def test_evaluate_returns_env_rewards(nets):
 
 def test_logged_eval_return_is_the_env_return_with_intrinsic_reward(tiny_runs):
     """In a run with --intrinsic-reward, the final logged eval return is reproduced by evaluating
-    the saved networks on the eval env (same seeds: seed + 100000 + evals so far * episodes)."""
+    the saved networks on the eval env (same seeds: envs.eval_seed of the evaluations so far)."""
     run = tiny_runs("dbc-none-ir", *SMOKE)
     checkpoint = torch.load(run.path / "model.pt", map_location="cpu", weights_only=True)
     encoder, actor = dbc_sac.Encoder(OBS_DIM, 50), dbc_sac.Actor(50, 1, 32)
     encoder.load_state_dict(checkpoint["encoder"])
     actor.load_state_dict(checkpoint["actor"])
     args = dbc_sac.Args(noise=NOISE, eval_episodes=EVAL_EPISODES)
-    seed = args.seed + 100_000 + (len(run.summary["eval_curve"]) - 1) * EVAL_EPISODES
+    seed = envs.eval_seed(args.seed, len(run.summary["eval_curve"]) - 1, EVAL_EPISODES)
     returns = manual_eval_returns(dbc_sac, encoder, actor, args, seed, EVAL_EPISODES)
     assert run.summary["metrics"]["final_eval_return"] == pytest.approx(returns.mean())
     assert run.summary["metrics"]["final_eval_return_std"] == pytest.approx(returns.std())

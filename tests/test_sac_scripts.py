@@ -5,7 +5,9 @@ and the tests check the numbers they log, not only that they exit."""
 from __future__ import annotations
 
 import ast
+import io
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -420,3 +422,21 @@ def test_help_documents_every_flag(script, capsys):
             assert f"{flag} {{{','.join(choices)}}}" in text
     module_defaults = MODULES[script].Args()
     assert f"(default: {module_defaults.sparsity})" in flat
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_progress_bar_counts_the_initial_updates(script, tmp_path, monkeypatch):
+    """The step count stands still during the burst of `learning_starts` updates: the bar says
+    which initial update it is at, so it does not look frozen."""
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    argv = ["--total-timesteps", "210", "--learning-starts", "200", "--eval-frequency", "210"]
+    run_in_process(script, [*argv, "--run-dir", str(tmp_path), "--feature-dim", "8"])
+    shown = terminal.getvalue().replace("\r", "\n")
+    for done in (0, 50, 100, 150):
+        assert f"initial updates {done}/200" in shown, done

@@ -1098,7 +1098,7 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
     """The report's rliable statistics, probability of improvement, performance profile and
     verdicts per paper claim, with the text that says how they are computed."""
     scale = (
-        "crossing returns as they are (already in [0, 1])"
+        "crossing returns as they are, already in [0, 1]"
         if experiment == "crossing"
         else f"cart-pole returns divided by their maximum, {CARTPOLE_MAX_RETURN:g}"
     )

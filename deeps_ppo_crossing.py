@@ -546,12 +546,14 @@ def representation_losses(
     metric's diagnostics; next_h and probs (the policy at h) carry no gradient."""
     pred_next_h = transition_model(h, actions)
     losses = {"transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean()}
-    z = projection(h)
     if aggregating:
+        z = projection(h)
         with torch.no_grad():
             target = deeps_target(probs, next_latents(transition_model, projection, h), gamma, perm)
         losses["deeps_loss"] = deeps_loss(z, target, perm)
     with torch.no_grad():
+        if not aggregating:  # psi only for the diagnostics: no graph before the switch
+            z = projection(h)
         metric = {
             "learned_distance": latent_distance(z, z[perm]).mean(),
             "policy_distance": total_variation(probs, probs[perm]).mean(),

@@ -577,7 +577,11 @@ DEEPS_PPO_RULES = [
         "        if True:\n            target = deeps_target(",
         "deeps_loss also detaches the target",
     ),
-    ("metric-stops-encoder", "z = projection(h)", "z = projection(h.detach())"),
+    (
+        "metric-stops-encoder",
+        "    if aggregating:\n        z = projection(h)",
+        "    if aggregating:\n        z = projection(h.detach())",
+    ),
     (
         "deeps-coef-dropped",
         'args.deeps_coef * repr_losses["deeps_loss"]',

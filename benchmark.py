@@ -1415,12 +1415,17 @@ class Diagnostics:
 
 @dataclass
 class Speed:
-    """Steps per second of every script on a short run at its defaults, and MiniGrid's floor."""
+    """Speed of every script on a short run at its defaults, beside a baseline revision's, and
+    the machine's floors: its matmul rate and MiniGrid's random-action rate."""
 
+    baseline: str = ""
+    """a git revision whose scripts run beside the working tree's, each pair back to back"""
     cartpole_steps: int = 3_000
     """run length of the cartpole scripts (the 1,000-update burst included)"""
     crossing_steps: int = 30_000
     """run length of the crossing scripts (DeePS switches to aggregation at half of it)"""
+    short_episode_length: int = 21
+    """the crossing runs again with episodes cut at this many steps (a trained policy's length)"""
     root: str = "bench_runs/speed"
     """where the speed runs go"""
     out_dir: str = "results"
@@ -1432,17 +1437,67 @@ SPEED_SCRIPTS = {
     "crossing": ("ppo_crossing.py", "rapid_ppo.py", "dbc_ppo_crossing.py", "deeps_ppo_crossing.py"),
 }
 
+# `python -c` programs that run a script as __main__ with its own folder first on sys.path (so a
+# baseline copy imports its own envs.py). SHORT_EPISODES cuts every crossing episode at argv[2]
+# steps; COUNT_FLOPS writes the matmul FLOPs of the whole run to argv[2].
+_RUN_SCRIPT = """
+import os, runpy, sys
+script = os.path.abspath(sys.argv[1])
+sys.path.insert(0, os.path.dirname(script))
+"""
+SHORT_EPISODES = (
+    _RUN_SCRIPT
+    + """
+import gymnasium as gym
+import envs
+length, make_crossing = int(sys.argv[2]), envs.make_crossing
+envs.make_crossing = lambda *a, **k: gym.wrappers.TimeLimit(make_crossing(*a, **k), length)
+sys.argv = [script, *sys.argv[3:]]
+runpy.run_path(script, run_name="__main__")
+"""
+)
+COUNT_FLOPS = (
+    _RUN_SCRIPT
+    + """
+from torch.utils.flop_counter import FlopCounterMode
+out, sys.argv = sys.argv[2], [script, *sys.argv[3:]]
+with FlopCounterMode(display=False) as counter:
+    runpy.run_path(script, run_name="__main__")
+open(out, "w").write(str(counter.get_total_flops()))
+"""
+)
 
-def random_action_sps(steps: int, seed: int = 0) -> float:
-    """Steps per second of uniform random actions in the crossing env as the scripts wrap it."""
+
+def matmul_rate(m: int = 512, k: int = 256, n: int = 256, seconds: float = 2.0) -> float:
+    """FLOP/s of an fp32 (m x k) @ (k x n) matmul on one torch thread (the SAC heads' shape)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(20):
+        a @ b
+    calls, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < seconds:
+        a @ b
+        calls += 1
+    torch.set_num_threads(threads)
+    return 2 * m * k * n * calls / elapsed
+
+
+def random_action_sps(steps: int, seed: int = 0, episode_length: Optional[int] = None) -> float:
+    """Steps per second of uniform random actions in the crossing env as the scripts wrap it
+    (episodes cut at `episode_length` steps if given)."""
     import gymnasium as gym
 
     import envs
 
-    vector_env = gym.vector.SyncVectorEnv(
-        [lambda: gym.wrappers.RecordEpisodeStatistics(envs.make_crossing(envs.TRAIN_LAYOUTS))],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+    def make():
+        env = envs.make_crossing(envs.TRAIN_LAYOUTS)
+        env = env if episode_length is None else gym.wrappers.TimeLimit(env, episode_length)
+        return gym.wrappers.RecordEpisodeStatistics(env)
+
+    vector_env = gym.vector.SyncVectorEnv([make], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
     vector_env.reset(seed=seed)
     actions = np.random.default_rng(seed).integers(0, vector_env.single_action_space.n, (steps, 1))
     start = time.perf_counter()
@@ -1451,49 +1506,170 @@ def random_action_sps(steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def export_revision(revision: str, folder: Path) -> Path:
+    """The project's files at a git revision, extracted into `folder` (the baseline's scripts)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(
+        ["git", "-C", str(PROJECT_DIR), "archive", revision], capture_output=True, check=False
+    )
+    if archive.returncode != 0:
+        raise SystemExit(f"error: git archive {revision}: {archive.stderr.decode().strip()}")
+    subprocess.run(["tar", "-x", "-C", str(folder)], input=archive.stdout, check=True)
+    return folder
+
+
+def speed_flags(script: str, steps: int) -> list[str]:
+    """A short run at the script's defaults, evaluated only at its end."""
+    flags = ["--total-timesteps", str(steps), "--eval-frequency", str(steps)]
+    if script in SPEED_SCRIPTS["crossing"]:
+        flags += ["--unseen-eval-frequency", str(steps)]
+    if script == "deeps_ppo_crossing.py":
+        flags += ["--aggregation-start", str(steps // 2)]
+    return flags
+
+
+def timed_run(cmd: Speed, name: str, command: list[str]) -> dict:
+    """Runs one speed command (one torch thread) and returns its summary.json."""
+    run_path = Path(cmd.root) / name
+    command = [*command, "--run-dir", cmd.root, "--run-name", name]
+    job = Job(
+        name, name, None, 1, tuple(command), run_path, Path(cmd.root) / "logs" / f"{name}.log"
+    )
+    if run_job(job, ".") != 0:
+        raise SystemExit(f"error: {name} failed; log: {job.log_path}")
+    return json.loads((run_path / "summary.json").read_text())
+
+
+def update_flops(cmd: Speed, script_path: Path, name: str) -> float:
+    """Matmul FLOPs per update of a SAC-family script: a 300-step run (100 random steps, then
+    the 100-update burst and 1 update per step) under torch's FLOP counter, over its updates."""
+    out = Path(cmd.root) / f"{name}.flops"
+    flags = ["--total-timesteps", "300", "--learning-starts", "100", "--eval-frequency", "300"]
+    command = [sys.executable, "-c", COUNT_FLOPS, str(script_path), str(out), *flags]
+    summary = timed_run(cmd, name, command)
+    return float(out.read_text()) / summary["metrics"]["num_updates"]
+
+
 def measure_speed(cmd: Speed) -> Path:
-    """Runs each script once (one thread, one after another) and writes results/speed.md."""
-    lines = [
-        "| script | steps | steps/s, whole run | steps/s, evaluation excluded | time per step vs first |",
-        "|---|---|---|---|---|",
-    ]
-    ppo_train_sps = None
+    """Runs each script (and its baseline copy) one after another and writes results/speed.md."""
+    versions = {"": PROJECT_DIR}
+    if cmd.baseline:
+        versions = {
+            "baseline": export_revision(cmd.baseline, Path(cmd.root) / "baseline"),
+            "": PROJECT_DIR,
+        }
+    rate = matmul_rate()
+    floor = random_action_sps(cmd.crossing_steps)
+    short_floor = random_action_sps(cmd.crossing_steps, episode_length=cmd.short_episode_length)
+    results: dict[tuple[str, str], dict] = {}
     for family, scripts in SPEED_SCRIPTS.items():
         steps = cmd.cartpole_steps if family == "cartpole" else cmd.crossing_steps
-        baseline = None
         for script in scripts:
-            name = f"{Path(script).stem}__steps{steps}"
-            command = [sys.executable, os.path.relpath(PROJECT_DIR / script)]
-            command += ["--total-timesteps", str(steps), "--run-dir", cmd.root, "--run-name", name]
-            if family == "crossing":
-                command += ["--eval-frequency", str(steps)]
-            if script == "deeps_ppo_crossing.py":
-                command += ["--aggregation-start", str(steps // 2)]
-            log_path = Path(cmd.root) / "logs" / f"{name}.log"
-            job = Job(name, script, None, 1, tuple(command), Path(cmd.root) / name, log_path)
-            if run_job(job, ".") != 0:
-                raise SystemExit(f"error: {script} failed; log: {job.log_path}")
-            summary = json.loads((job.run_path / "summary.json").read_text())
-            sps, train_sps = summary["sps"], summary["train_sps"]
-            baseline = baseline or train_sps
-            if family == "crossing":
-                ppo_train_sps = ppo_train_sps or train_sps
-            lines.append(
-                f"| `{script}` | {steps} | {sps:.1f} | {train_sps:.1f} | {baseline / train_sps:.2f}x |"
-            )
-            print(lines[-1])
-    floor = random_action_sps(cmd.crossing_steps)
-    lines.append(
-        f"| random actions, crossing env (the floor) | {cmd.crossing_steps} | | {floor:.0f} | |"
-    )
-    lines.append(
-        f"\nPPO with evaluation excluded runs at {ppo_train_sps / floor:.2f} of the floor."
-    )
+            for version, folder in versions.items():
+                path, stem = folder / script, f"{version or 'current'}__{Path(script).stem}"
+                flags = speed_flags(script, steps)
+                summary = timed_run(cmd, stem, [sys.executable, str(path), *flags])
+                result = {"train_sps": summary["train_sps"]}
+                if family == "cartpole":
+                    train_time = steps / summary["train_sps"]
+                    result["ms_per_update"] = 1e3 * train_time / summary["metrics"]["num_updates"]
+                    if not version:  # the FLOP-bound fraction is the current code's
+                        result["flops"] = update_flops(cmd, path, f"{stem}__flops")
+                else:
+                    short = [sys.executable, "-c", SHORT_EPISODES, str(path)]
+                    short += [str(cmd.short_episode_length), *flags]
+                    result["short_sps"] = timed_run(cmd, f"{stem}__short", short)["train_sps"]
+                results[script, version] = result
+                print(script, version or "current", result)
+    text = format_speed(cmd, results, rate, floor, short_floor)
     out = Path(cmd.out_dir) / "speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines) + "\n")
+    out.write_text(text)
     print(f"wrote {out}")
     return out
+
+
+def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_floor: float) -> str:
+    """results/speed.md from the measurements of `measure_speed`."""
+    baseline = f" beside the scripts at `{cmd.baseline}`" if cmd.baseline else ""
+    command = "python benchmark.py speed" + (f" --baseline {cmd.baseline}" if cmd.baseline else "")
+    has_baseline = bool(cmd.baseline)
+    sac, ppo = SPEED_SCRIPTS["cartpole"][0], SPEED_SCRIPTS["crossing"][0]
+    lines = [
+        "# Speed",
+        "",
+        f"`{command}`: the working tree's scripts (`{code_version_of_tree()}`){baseline}, one",
+        "torch thread each, one run at a time, evaluation time excluded. The same seed and flags in",
+        "both columns.",
+        "",
+        f"- matmul rate, fp32 512x256 @ 256x256 on one thread: {rate / 1e9:.1f} GFLOP/s",
+        f"- crossing env with random actions (the PPO family's floor): {floor:.0f} steps/s; with",
+        f"  episodes cut at {cmd.short_episode_length} steps: {short_floor:.0f} steps/s",
+        "",
+        f"## SAC family: cart-pole, {cmd.cartpole_steps:,} steps at the defaults (batch 512)",
+        "",
+        "Time per update includes the step's env step and action. FLOP-bound: the update's matmul",
+        "FLOPs (torch's FLOP counter) at the matmul rate above, as a fraction of the time taken.",
+        "",
+    ]
+    header = ["script"]
+    header += ["ms/update, baseline", "ms/update", "speed-up"] if has_baseline else ["ms/update"]
+    header += ["vs SAC", "matmul GFLOP/update", "FLOP-bound ms", "FLOP-bound fraction"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for script in SPEED_SCRIPTS["cartpole"]:
+        new = results[script, ""]
+        row = [f"`{script}`"]
+        if has_baseline:
+            old = results[script, "baseline"]
+            row += [f"{old['ms_per_update']:.2f}", f"{new['ms_per_update']:.2f}"]
+            row += [f"{old['ms_per_update'] / new['ms_per_update']:.2f}x"]
+        else:
+            row += [f"{new['ms_per_update']:.2f}"]
+        bound_ms = 1e3 * new["flops"] / rate
+        row += [f"{new['ms_per_update'] / results[sac, '']['ms_per_update']:.2f}x"]
+        row += [
+            f"{new['flops'] / 1e9:.2f}",
+            f"{bound_ms:.2f}",
+            f"{bound_ms / new['ms_per_update']:.2f}",
+        ]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += [
+        "",
+        f"## PPO family: crossing, {cmd.crossing_steps:,} steps at the defaults",
+        "",
+        "Steps/s with the random initial policy (~300-step episodes) and, in the last three",
+        f"columns, with every episode cut at {cmd.short_episode_length} steps as a trained policy's",
+        "are (RAPID's imitation steps and buffer inserts come per finished episode). Per step vs",
+        "PPO: time per step relative to `ppo_crossing.py` in the same regime.",
+        "",
+    ]
+    header = ["script"]
+    header += ["steps/s, baseline", "steps/s", "speed-up"] if has_baseline else ["steps/s"]
+    header += ["of the env rate", "per step vs PPO"]
+    header += ["short episodes: steps/s", "of the env rate", "per step vs PPO"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for script in SPEED_SCRIPTS["crossing"]:
+        new, base = results[script, ""], results[ppo, ""]
+        row = [f"`{script}`"]
+        if has_baseline:
+            old = results[script, "baseline"]
+            row += [f"{old['train_sps']:.0f}", f"{new['train_sps']:.0f}"]
+            row += [f"{new['train_sps'] / old['train_sps']:.2f}x"]
+        else:
+            row += [f"{new['train_sps']:.0f}"]
+        row += [f"{new['train_sps'] / floor:.2f}", f"{base['train_sps'] / new['train_sps']:.2f}x"]
+        row += [f"{new['short_sps']:.0f}", f"{new['short_sps'] / short_floor:.2f}"]
+        row += [f"{base['short_sps'] / new['short_sps']:.2f}x"]
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def code_version_of_tree() -> str:
+    """The working tree's commit, with `-dirty` if it has uncommitted changes (envs.code_version)."""
+    sys.path.insert(0, str(PROJECT_DIR))
+    import envs
+
+    return envs.code_version()
 
 
 def launch_on_slurm(cmd: Run, jobs: list[Job], argv: list[str]) -> int:

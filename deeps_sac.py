@@ -224,9 +224,9 @@ class QNetwork(nn.Module):
         super().__init__()
         self.net = nn.Sequential(
             layer_init(nn.Linear(feature_dim + action_dim, hidden_dim)),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             layer_init(nn.Linear(hidden_dim, hidden_dim)),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             layer_init(nn.Linear(hidden_dim, 1)),
         )
 
@@ -244,9 +244,9 @@ class Actor(nn.Module):
         super().__init__()
         self.trunk = nn.Sequential(
             layer_init(nn.Linear(feature_dim, hidden_dim)),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             layer_init(nn.Linear(hidden_dim, hidden_dim)),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
         )
         self.fc_mean = layer_init(nn.Linear(hidden_dim, action_dim))
         self.fc_logstd = layer_init(nn.Linear(hidden_dim, action_dim))
@@ -260,7 +260,8 @@ class Actor(nn.Module):
     def get_action(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A reparameterized sample tanh(u), its log-probability (B, 1), and tanh(mean)."""
         mean, log_std = self(h)
-        normal = torch.distributions.Normal(mean, log_std.exp())
+        # validate_args=False: the argument checks cost time here and host syncs on a GPU
+        normal = torch.distributions.Normal(mean, log_std.exp(), validate_args=False)
         x_t = normal.rsample()
         action = torch.tanh(x_t)
         # Change of variables for the tanh squashing (Haarnoja et al. 2018, appendix C).
@@ -293,7 +294,7 @@ class TransitionModel(nn.Module):
         self.net = nn.Sequential(
             nn.Linear(feature_dim + action_dim, hidden_dim),
             nn.LayerNorm(hidden_dim),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden_dim, feature_dim),
         )
 
@@ -448,8 +449,7 @@ class ReplayBuffer:
 def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
     """Polyak averaging: target <- tau * online + (1 - tau) * target."""
     with torch.no_grad():
-        for p, tp in zip(net.parameters(), target_net.parameters()):
-            tp.lerp_(p, tau)
+        torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), tau)
 
 
 def critic_losses(
@@ -503,7 +503,14 @@ def actor_and_alpha_losses(
     with torch.no_grad():
         h_actor = encoder(obs)  # the actor's input carries no gradient
     pi, log_pi, _ = actor.get_action(h_actor)
+    # The heads' weights get no gradient here (only the actor is stepped): skipping it saves
+    # a third of the heads' backward pass.
+    q_params = [*qf1.parameters(), *qf2.parameters()]
+    for p in q_params:
+        p.requires_grad_(False)
     min_qf_pi = torch.min(qf1(h_actor, pi), qf2(h_actor, pi))
+    for p in q_params:
+        p.requires_grad_(True)
     actor_loss = (alpha * log_pi - min_qf_pi).mean()
     alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
     return actor_loss, alpha_loss
@@ -583,14 +590,15 @@ if __name__ == "__main__":
     qf1_target.load_state_dict(qf1.state_dict())
     qf2_target.load_state_dict(qf2.state_dict())
     # The encoder is trained by the critic loss (Kemertas & Aumentado-Armstrong 2021).
+    # fused=True: one kernel for all of an optimizer's tensors (the same update up to rounding)
     q_optimizer = optim.Adam(
-        [*encoder.parameters(), *qf1.parameters(), *qf2.parameters()], lr=args.q_lr
+        [*encoder.parameters(), *qf1.parameters(), *qf2.parameters()], lr=args.q_lr, fused=True
     )
-    actor_optimizer = optim.Adam(actor.parameters(), lr=args.policy_lr)
+    actor_optimizer = optim.Adam(actor.parameters(), lr=args.policy_lr, fused=True)
     target_entropy = -float(action_dim)
     log_alpha = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)
     alpha = log_alpha.detach().exp()
-    a_optimizer = optim.Adam([log_alpha], lr=args.alpha_lr)
+    a_optimizer = optim.Adam([log_alpha], lr=args.alpha_lr, fused=True)
     # DeePS: forward model and projection; the representation loss has its own optimizers.
     transition_model = TransitionModel(
         args.feature_dim, action_dim, args.transition_hidden_dim, max_norm
@@ -601,9 +609,9 @@ if __name__ == "__main__":
         else nn.Identity()
     )
     encoder_optimizer = optim.Adam(
-        [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr
+        [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr, fused=True
     )
-    decoder_optimizer = optim.Adam(transition_model.parameters(), lr=args.decoder_lr)
+    decoder_optimizer = optim.Adam(transition_model.parameters(), lr=args.decoder_lr, fused=True)
     optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, decoder_optimizer]
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)

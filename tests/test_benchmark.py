@@ -639,34 +639,64 @@ def test_report_never_mixes_run_lengths(tmp_path):
 
 def test_random_action_floor_is_positive():
     assert benchmark.random_action_sps(200) > 0
+    assert benchmark.random_action_sps(200, episode_length=5) > 0
 
 
-def test_speed_table_reports_every_script_and_the_floor(tmp_path, monkeypatch):
-    """measure_speed runs each script once and tabulates ratios to the first of its family."""
-    commands = []
+def test_matmul_rate_is_the_flops_of_the_timed_calls(monkeypatch):
+    """2 m k n FLOPs per call over the elapsed time. A fake clock that moves 0.5 s per read:
+    start 0, then 0.5 (< 2 s: a call), 1.0, 1.5 (two more), 2.0 (stop): 3 calls in 2 s."""
+    clock = iter(np.arange(0.0, 1000.0, 0.5))
+    monkeypatch.setattr(benchmark.time, "perf_counter", lambda: next(clock))
+    rate = benchmark.matmul_rate(8, 4, 2, seconds=2.0)
+    assert rate == pytest.approx(2 * 8 * 4 * 2 * 3 / 2.0)
 
-    def fake_run_job(job, cwd):
-        commands.append(job.command)
-        job.run_path.mkdir(parents=True)
-        rate = 100.0 if "sac_continuous" in job.name or "ppo_crossing" in job.name else 50.0
-        summary = {"sps": rate / 2, "train_sps": rate}
-        (job.run_path / "summary.json").write_text(json.dumps(summary))
-        return 0
 
-    monkeypatch.setattr(benchmark, "run_job", fake_run_job)
-    monkeypatch.setattr(benchmark, "random_action_sps", lambda steps: 400.0)
+def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_path, monkeypatch):
+    """measure_speed: each script's baseline copy, then the working tree's, with the same flags;
+    the table's ratios recomputed here from the fake measurements."""
+    calls = []
+    ms = {"sac_continuous_cartpole": 20.0, "dbc_sac": 26.0, "deeps_sac": 28.0}
+    sps = {"ppo_crossing": 2000.0, "rapid_ppo": 1800.0, "dbc_ppo_crossing": 1500.0}
+    sps["deeps_ppo_crossing"] = 1400.0
+
+    def fake_timed_run(cmd, name, command):
+        calls.append((name, command))
+        version, stem = name.split("__")[:2]
+        speedup = 1.0 if version == "baseline" else 2.0
+        if stem in ms:  # 1,000 updates over the run's 1,000 steps
+            return {"train_sps": 1e3 / (ms[stem] / speedup), "metrics": {"num_updates": 1000}}
+        short = 0.5 if name.endswith("__short") else 1.0
+        return {"train_sps": sps[stem] * speedup * short}
+
+    monkeypatch.setattr(benchmark, "timed_run", fake_timed_run)
+    monkeypatch.setattr(benchmark, "update_flops", lambda cmd, path, name: 1e9)
+    monkeypatch.setattr(benchmark, "matmul_rate", lambda: 100e9)
+    monkeypatch.setattr(benchmark, "random_action_sps", lambda steps, episode_length=None: 8000.0)
+    monkeypatch.setattr(benchmark, "export_revision", lambda rev, folder: tmp_path / "old")
     cmd = benchmark.Speed(
-        cartpole_steps=20, crossing_steps=40, root=str(tmp_path / "r"), out_dir=str(tmp_path / "o")
+        baseline="abc123",
+        cartpole_steps=1000,
+        crossing_steps=40,
+        root=str(tmp_path / "r"),
+        out_dir=str(tmp_path / "o"),
     )
     text = benchmark.measure_speed(cmd).read_text()
     scripts = [s for family in benchmark.SPEED_SCRIPTS.values() for s in family]
-    assert [c[1].split("/")[-1] for c in commands] == scripts
-    assert all("--total-timesteps" in c for c in commands)
-    deeps_crossing = commands[scripts.index("deeps_ppo_crossing.py")]
-    assert deeps_crossing[deeps_crossing.index("--aggregation-start") + 1] == "20"
-    assert "| `dbc_sac.py` | 20 | 25.0 | 50.0 | 2.00x |" in text
-    assert "| `ppo_crossing.py` | 40 | 50.0 | 100.0 | 1.00x |" in text
-    assert "0.25 of the floor" in text
+    timed = [(name, command) for name, command in calls if not name.endswith("__short")]
+    assert [name for name, _ in timed] == [
+        f"{version}__{script[:-3]}" for script in scripts for version in ("baseline", "current")
+    ]
+    for (_, old), (_, new) in zip(timed[::2], timed[1::2]):
+        assert old[1] == str(tmp_path / "old" / Path(new[1]).name)  # the baseline's copy
+        assert old[2:] == new[2:]  # the same flags
+    deeps = dict(timed)["current__deeps_ppo_crossing"]
+    assert deeps[deeps.index("--aggregation-start") + 1] == "20"
+    # dbc_sac: 26 -> 13 ms (2.00x), 13 / 10 ms of SAC = 1.30x; 1 GFLOP at 100 GFLOP/s = 10 ms
+    assert "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 10.00 | 0.77 |" in text
+    # rapid: 1800 -> 3600 steps/s; 3600 / 8000 = 0.45 of the env; PPO 4000 / 3600 = 1.11x;
+    # short episodes: half of each
+    assert "| `rapid_ppo.py` | 1800 | 3600 | 2.00x | 0.45 | 1.11x | 1800 | 0.23 | 1.11x |" in text
+    assert "--baseline abc123" in text
 
 
 def test_curves_fall_back_to_the_summary_without_event_files(tmp_path):

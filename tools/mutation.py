@@ -169,8 +169,16 @@ SAC_RULES = [
         "a_optimizer.step()",
     ),
     # SAC: targets, schedules, optimizers
-    ("polyak-one-minus-tau", "tp.lerp_(p, tau)", "tp.lerp_(p, 1 - tau)"),
-    ("polyak-moves-online", "tp.lerp_(p, tau)", "p.lerp_(tp, tau)"),
+    (
+        "polyak-one-minus-tau",
+        "list(target_net.parameters()), list(net.parameters()), tau)",
+        "list(target_net.parameters()), list(net.parameters()), 1 - tau)",
+    ),
+    (
+        "polyak-moves-online",
+        "list(target_net.parameters()), list(net.parameters()), tau)",
+        "list(net.parameters()), list(target_net.parameters()), tau)",
+    ),
     (
         "polyak-skips-encoder",
         "soft_update(encoder, encoder_target, args.tau)",
@@ -414,8 +422,8 @@ DBC_RULES = [
     ),
     (
         "decoder-without-reward-decoder",
-        "[*transition_model.parameters(), *reward_decoder.parameters()], lr=args.decoder_lr",
-        "[*transition_model.parameters()], lr=args.decoder_lr",
+        "[*transition_model.parameters(), *reward_decoder.parameters()],",
+        "[*transition_model.parameters()],",
     ),
     ("ball-radius", "max_norm = 0.5 / (1 - args.gamma)", "max_norm = 1.0 / (1 - args.gamma)"),
 ]

@@ -220,22 +220,55 @@ class Agent(nn.Module):
         return action, log_prob, entropy, self.critic(h), h
 
 
+class RolloutPolicy:
+    """The agent's sampling and value in numpy, for the rollout's batch-1 steps.
+
+    At batch size 1 torch's per-op overhead makes its forward about 4x the same MLP in numpy.
+    The weights are copied once per rollout (they do not change during it); the update's
+    log pi_old and V_old are recomputed after the rollout in one batched torch forward.
+    """
+
+    def __init__(self, agent: Agent):
+        linears = (agent.encoder[0], agent.encoder[2], agent.actor, agent.critic)
+        self.layers = [  # copies of (W.T, b): x @ W.T + b is nn.Linear's x -> y
+            (lin.weight.detach().cpu().numpy().T.copy(), lin.bias.detach().cpu().numpy().copy())
+            for lin in linears
+        ]
+
+    def encode(self, x: np.ndarray) -> np.ndarray:
+        (w1, b1), (w2, b2) = self.layers[:2]
+        return np.tanh(np.tanh(x @ w1 + b1) @ w2 + b2)
+
+    def sample(self, x: np.ndarray, uniform: np.ndarray) -> np.ndarray:
+        """Actions by Agent.get_action_and_value's inverse-CDF rule, given its (N, 1) uniforms."""
+        w, b = self.layers[2]
+        logits = self.encode(x) @ w + b
+        probs = np.exp(logits - logits.max(axis=-1, keepdims=True))
+        cdf = (probs / probs.sum(axis=-1, keepdims=True)).cumsum(axis=-1)
+        return (cdf < uniform * cdf[:, -1:]).sum(axis=-1)
+
+    def value(self, x: np.ndarray) -> np.ndarray:
+        w, b = self.layers[3]
+        return (self.encode(x) @ w + b)[:, 0]
+
+
 def compute_gae(
-    rewards: torch.Tensor,
-    values: torch.Tensor,
-    episode_ends: torch.Tensor,
-    next_value: torch.Tensor,
+    rewards: np.ndarray,
+    values: np.ndarray,
+    episode_ends: np.ndarray,
+    next_value: np.ndarray,
     gamma: float,
     gae_lambda: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Generalized advantage estimation (Schulman et al. 2016) over a (T, N) rollout.
 
     episode_ends[t] is 1 where step t ended an episode (terminated or truncated): nothing is
     bootstrapped across it. A truncated step's reward already holds gamma * V(final obs).
     next_value is V of the observation after the last step. Returns (advantages, returns).
+    In numpy: the loop's ops on (N,) rows cost a fraction of torch's.
     """
-    advantages = torch.zeros_like(rewards)
-    last_gae = torch.zeros_like(next_value)
+    advantages = np.zeros_like(rewards)
+    last_gae = np.zeros_like(next_value)
     for t in reversed(range(rewards.shape[0])):
         next_values = next_value if t == rewards.shape[0] - 1 else values[t + 1]
         nonterminal = 1.0 - episode_ends[t]
@@ -429,6 +462,15 @@ def imitation_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor) -> to
     return -logprob.mean()
 
 
+def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """nn.utils.clip_grad_norm_'s rule: scale all gradients by min(1, max_norm / (norm + 1e-6)),
+    norm the L2 norm of all of them; one norm of their concatenation costs half as much."""
+    grads = [p.grad for p in params if p.grad is not None]
+    norm = torch.linalg.vector_norm(torch.cat([g.flatten() for g in grads]))
+    torch._foreach_mul_(grads, torch.clamp(max_norm / (norm + 1e-6), max=1.0))
+    return norm
+
+
 def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
     """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
     values = {name: float(value.detach()) for name, value in losses.items()}
@@ -490,13 +532,11 @@ if __name__ == "__main__":
     episode_obs = [[] for _ in range(args.num_envs)]
     episode_actions = [[] for _ in range(args.num_envs)]
 
-    # Rollout storage; next_obs_buf keeps each step's real next observation (final obs at ends).
-    obs = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
-    actions = torch.zeros((args.num_steps, args.num_envs), dtype=torch.long, device=device)
-    logprobs = torch.zeros((args.num_steps, args.num_envs), device=device)
-    rewards = torch.zeros((args.num_steps, args.num_envs), device=device)
-    episode_ends = torch.zeros((args.num_steps, args.num_envs), device=device)
-    values = torch.zeros((args.num_steps, args.num_envs), device=device)
+    # Rollout storage in numpy (the steps run no torch op), converted once per rollout.
+    obs = np.zeros((args.num_steps, args.num_envs, obs_dim), dtype=np.float32)
+    actions = np.zeros((args.num_steps, args.num_envs), dtype=np.int64)
+    rewards = np.zeros((args.num_steps, args.num_envs), dtype=np.float32)
+    episode_ends = np.zeros((args.num_steps, args.num_envs), dtype=np.float32)
 
     global_step, num_episodes, next_eval, last_test = 0, 0, args.eval_frequency, float("nan")
     next_unseen_eval, unseen_history, unseen_time = args.unseen_eval_frequency, [], 0.0
@@ -509,36 +549,33 @@ if __name__ == "__main__":
         dynamic_ncols=True,
         desc=run_name[:40],
     )
-    next_obs_np, _ = train_envs.reset(seed=args.seed)
-    next_obs = torch.as_tensor(next_obs_np, device=device)
+    next_obs, _ = train_envs.reset(seed=args.seed)
 
     for iteration in range(1, num_iterations + 1):
         finished_episodes = 0
+        # The rollout's policy in numpy, sampling from torch's generator one uniform per env and
+        # step, in the order Agent.get_action_and_value draws them.
+        policy = RolloutPolicy(agent)
+        uniforms = torch.rand(args.num_steps, args.num_envs, 1).numpy()
         for step in range(args.num_steps):
             global_step += args.num_envs
             obs[step] = next_obs
-            with torch.inference_mode():
-                action, logprob, _, value, _ = agent.get_action_and_value(next_obs)
-            values[step] = value.flatten()
-            actions[step], logprobs[step] = action, logprob
-            obs_np, action_np = next_obs_np, action.cpu().numpy()
-            next_obs_np, reward, terminations, truncations, infos = train_envs.step(action_np)
+            action = policy.sample(next_obs, uniforms[step])
+            actions[step] = action
             for i in range(args.num_envs):
-                episode_obs[i].append(obs_np[i])
-                episode_actions[i].append(action_np[i])
+                episode_obs[i].append(next_obs[i])
+                episode_actions[i].append(action[i])
+            next_obs, reward, terminations, truncations, infos = train_envs.step(action)
             ended = terminations | truncations
-            reward = torch.as_tensor(reward, dtype=torch.float32, device=device)
+            reward = reward.astype(np.float32)
             # MiniGrid also flags truncation when the goal is reached on the last step: terminal.
             bootstrap = truncations & ~terminations
             if bootstrap.any():
                 # Truncation is not terminal: bootstrap from the value of the final observation.
-                final_obs = torch.as_tensor(np.stack(infos["final_obs"][bootstrap]), device=device)
-                with torch.no_grad():
-                    final_values = agent.get_value(final_obs).flatten()
-                reward[torch.as_tensor(bootstrap, device=device)] += args.gamma * final_values
+                final_values = policy.value(np.stack(infos["final_obs"][bootstrap]))
+                reward[bootstrap] += args.gamma * final_values
             rewards[step] = reward
-            episode_ends[step] = torch.as_tensor(ended, dtype=torch.float32, device=device)
-            next_obs = torch.as_tensor(next_obs_np, device=device)
+            episode_ends[step] = ended
             for i in np.flatnonzero(ended):
                 episode = infos["final_info"]["episode"]
                 num_episodes += 1
@@ -552,19 +589,21 @@ if __name__ == "__main__":
                 episode_obs[i], episode_actions[i] = [], []
                 finished_episodes += 1
 
-        # ALGO LOGIC: advantages (GAE); no bootstrap across episode ends.
+        # log pi_old(a|s) and V_old(s) of the whole rollout in one batched forward.
+        b_obs = torch.as_tensor(obs.reshape((-1, obs_dim)), device=device)
+        b_actions = torch.as_tensor(actions.reshape(-1), device=device)
         with torch.no_grad():
-            next_value = agent.get_value(next_obs).flatten()
-            advantages, returns = compute_gae(
-                rewards, values, episode_ends, next_value, args.gamma, args.gae_lambda
-            )
-        b_obs = obs.reshape((-1, obs_dim))
-        b_logprobs, b_actions = logprobs.reshape(-1), actions.reshape(-1)
-        b_advantages, b_returns, b_values = (
-            advantages.reshape(-1),
-            returns.reshape(-1),
-            values.reshape(-1),
+            _, b_logprobs, _, b_values, _ = agent.get_action_and_value(b_obs, b_actions)
+        b_values = b_values.flatten()
+        values = b_values.cpu().numpy().reshape((args.num_steps, args.num_envs))
+
+        # ALGO LOGIC: advantages (GAE); no bootstrap across episode ends.
+        next_value = policy.value(next_obs)
+        advantages, returns = compute_gae(
+            rewards, values, episode_ends, next_value, args.gamma, args.gae_lambda
         )
+        b_advantages = torch.as_tensor(advantages.reshape(-1), device=device)
+        b_returns = torch.as_tensor(returns.reshape(-1), device=device)
 
         # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
         b_inds = np.arange(batch_size)
@@ -572,7 +611,7 @@ if __name__ == "__main__":
         for _epoch in range(args.update_epochs):
             np.random.shuffle(b_inds)
             for start in range(0, batch_size, minibatch_size):
-                mb_inds = b_inds[start : start + minibatch_size]
+                mb_inds = torch.as_tensor(b_inds[start : start + minibatch_size], device=device)
                 loss, ppo_stats, h = ppo_loss(
                     agent,
                     b_obs[mb_inds],
@@ -586,7 +625,7 @@ if __name__ == "__main__":
                 clipfracs.append(ppo_stats.pop("clipfrac"))
                 optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+                clip_grad_norm(params, args.max_grad_norm)
                 optimizer.step()
 
         # RAPID: imitate the ranking buffer, `imitation_steps` per finished episode (no clipping).
@@ -601,7 +640,7 @@ if __name__ == "__main__":
             il_loss.backward()
             optimizer.step()
 
-        y_pred, y_true = b_values.cpu().numpy(), b_returns.cpu().numpy()
+        y_pred, y_true = values.reshape(-1), returns.reshape(-1)
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
         losses = {**ppo_stats}

@@ -389,16 +389,17 @@ def test_rewards_bootstrap_only_true_truncations(cycle_run, script, end_mode):
     agent, gamma = ns["agent"], ns["args"].gamma
     steps = np.arange(NUM_STEPS, 2 * NUM_STEPS) + 1
     ends = steps % CYCLE_LENGTH == 0
-    np.testing.assert_array_equal(ns["episode_ends"][:, 0].numpy(), ends.astype(np.float32))
+    np.testing.assert_array_equal(ns["episode_ends"][:, 0], ends.astype(np.float32))
     with torch.no_grad():
         # The agent did not move (learning rate 1e-12): its values are those of the rollout.
-        torch.testing.assert_close(agent.get_value(ns["obs"][:, 0])[:, 0], ns["values"][:, 0])
+        values = agent.get_value(torch.as_tensor(ns["obs"][:, 0]))[:, 0]
+        torch.testing.assert_close(values, torch.as_tensor(ns["values"][:, 0]))
         final_value = float(agent.get_value(torch.as_tensor(cycle_obs(CYCLE_LENGTH))[None]))
     bootstrap = gamma * final_value if end_mode == "truncated" else 0.0
     expected = np.where(ends, CYCLE_REWARD + bootstrap, 0.0)
-    np.testing.assert_allclose(ns["rewards"][:, 0].numpy(), expected, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ns["rewards"][:, 0], expected, rtol=1e-6, atol=1e-6)
     # No phantom step: the observation after an end is the next episode's first.
-    np.testing.assert_array_equal(ns["obs"][:, 0, 0].numpy(), (steps - 1) % CYCLE_LENGTH)
+    np.testing.assert_array_equal(ns["obs"][:, 0, 0], (steps - 1) % CYCLE_LENGTH)
     assert ns["summary"]["metrics"]["final_test_return"] == pytest.approx(CYCLE_REWARD)
     assert ns["summary"]["metrics"]["final_train_return"] == pytest.approx(CYCLE_REWARD)
 
@@ -411,11 +412,11 @@ def test_stored_next_observations_are_final_at_ends(cycle_run, script):
     ns = cycle_run(script, "truncated")
     steps = np.arange(NUM_STEPS, 2 * NUM_STEPS) + 1
     expected_codes = (steps - 1) % CYCLE_LENGTH + 1
-    np.testing.assert_array_equal(ns["next_obs_buf"][:, 0, 0].numpy(), expected_codes)
-    assert torch.all(ns["next_obs_buf"][:, 0, 1] == 7)
+    np.testing.assert_array_equal(ns["next_obs_buf"][:, 0, 0], expected_codes)
+    assert np.all(ns["next_obs_buf"][:, 0, 1] == 7)
     if script == DBC:
         expected = np.where(steps % CYCLE_LENGTH == 0, CYCLE_REWARD, 0.0)
-        np.testing.assert_allclose(ns["env_rewards"][:, 0].numpy(), expected)
+        np.testing.assert_allclose(ns["env_rewards"][:, 0], expected)
 
 
 @pytest.mark.parametrize("script", [RAPID, DEEPS])

@@ -219,6 +219,83 @@ def test_log_prob_entropy_value_match_categorical(module):
     torch.testing.assert_close(sampled_log_prob, dist.log_prob(sampled))
 
 
+# The actor's weight scale: the near-uniform init, a spread and a peaked policy.
+ACTOR_SCALES = {"init": 1.0, "spread": 30.0, "peaked": 300.0}
+
+
+@by_name(PPO_MODULES)
+@pytest.mark.parametrize("scale", ACTOR_SCALES)
+def test_rollout_policy_samples_as_the_torch_forward(module, scale):
+    """The numpy rollout policy, on the same weights and the same torch uniforms, samples the
+    actions the torch forward samples, at batch size 1 (as in the rollout) and batched; the
+    log-probabilities and values recomputed by the batched torch forward are the torch
+    forward's, and the numpy value (the bootstrap's) matches the torch value."""
+    torch.manual_seed(2)
+    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS)
+    with torch.no_grad():
+        agent.actor.weight.mul_(ACTOR_SCALES[scale])
+    x_np = crossing_observations(3000)
+    x = torch.as_tensor(x_np)
+    policy = module.RolloutPolicy(agent)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        actions, log_probs, _, values, _ = agent.get_action_and_value(x)
+    torch.manual_seed(3)
+    np_actions = policy.sample(x_np, torch.rand(len(x), 1).numpy())
+    assert np_actions.dtype == np.int64 and np_actions.shape == (len(x),)
+    np.testing.assert_array_equal(np_actions, actions.numpy())
+    assert len(np.unique(np_actions)) > (1 if scale == "peaked" else 5)
+    with torch.no_grad():
+        _, recomputed, _, recomputed_values, _ = agent.get_action_and_value(
+            x, torch.as_tensor(np_actions)
+        )
+    torch.testing.assert_close(recomputed, log_probs)
+    torch.testing.assert_close(recomputed_values, values)
+    np.testing.assert_allclose(policy.value(x_np), values[:, 0].numpy(), rtol=1e-5, atol=1e-6)
+    # Batch size 1, the rollout's uniforms drawn at once: torch draws them in the same order.
+    torch.manual_seed(4)
+    with torch.no_grad():
+        one_by_one = [int(agent.get_action_and_value(x[t : t + 1])[0]) for t in range(300)]
+    torch.manual_seed(4)
+    uniforms = torch.rand(300, 1, 1).numpy()
+    rollout = [int(policy.sample(x_np[t : t + 1], uniforms[t])[0]) for t in range(300)]
+    assert rollout == one_by_one
+
+
+@by_name(PPO_MODULES)
+def test_rollout_policy_copies_the_weights(module):
+    """The rollout's policy is a snapshot: a later update of the agent does not reach it."""
+    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS)
+    x = crossing_observations(50)
+    policy = module.RolloutPolicy(agent)
+    before = policy.value(x).copy()
+    with torch.no_grad():
+        for p in agent.parameters():
+            p.add_(1.0)
+    np.testing.assert_array_equal(policy.value(x), before)
+
+
+@by_name(PPO_MODULES)
+@pytest.mark.parametrize("max_norm", [0.05, 100.0], ids=["clipped", "unclipped"])
+def test_clip_grad_norm_is_torchs(module, max_norm):
+    """clip_grad_norm scales the gradients as nn.utils.clip_grad_norm_ does (parameters
+    without a gradient left alone) and returns the same total norm."""
+    torch.manual_seed(5)
+    nets = [module.Agent(6, NUM_ACTIONS, 16) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    frozen = torch.nn.Parameter(torch.ones(3))  # no gradient, like psi before DeePS's switch
+    x = torch.randn(20, 6)
+    for net in nets:
+        _, log_prob, entropy, value, _ = net.get_action_and_value(x, torch.arange(20) % 7)
+        (log_prob.sum() + entropy.sum() + value.sum()).backward()
+    norm = module.clip_grad_norm([*nets[0].parameters(), frozen], max_norm)
+    expected = torch.nn.utils.clip_grad_norm_([*nets[1].parameters(), frozen], max_norm)
+    torch.testing.assert_close(norm, expected)
+    assert (norm > max_norm) == (max_norm == 0.05) and frozen.grad is None
+    for p, q in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(p.grad, q.grad)
+
+
 # ---------------------------------------------------------------------------------------------
 # GAE (SPEC 6: truncation bootstraps V(final obs) through the reward; no bootstrap across ends)
 # ---------------------------------------------------------------------------------------------
@@ -243,10 +320,14 @@ for _ in range(4):
 GAE_ADVANTAGES = [[a0, a1] for a0, a1 in zip([1.116, 0.3, 0.49, -0.5, 2.9], ENV1_ADV)]
 
 
+def f32(rows) -> np.ndarray:
+    return np.array(rows, dtype=np.float32)
+
+
 def gae(module, rewards=GAE_REWARDS, values=GAE_VALUES):
-    t = torch.tensor
+    """compute_gae on the rollout's numpy float32 storage."""
     return module.compute_gae(
-        t(rewards), t(values), t(GAE_ENDS, dtype=torch.float32), t(GAE_NEXT_VALUE), GAMMA, LAMBDA
+        f32(rewards), f32(values), f32(GAE_ENDS), f32(GAE_NEXT_VALUE), GAMMA, LAMBDA
     )
 
 
@@ -255,11 +336,10 @@ def test_compute_gae_hand_values(module):
     np.testing.assert_allclose(ENV1_ADV, [0.245651584, 0.4106272, 0.63976, 0.958, 1.4])
     advantages, returns = gae(module)
     assert advantages.shape == returns.shape == (5, 2)
-    np.testing.assert_allclose(advantages.numpy(), GAE_ADVANTAGES, rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(
-        returns.numpy(), np.add(GAE_ADVANTAGES, GAE_VALUES), rtol=1e-6, atol=1e-6
-    )
-    np.testing.assert_allclose(returns[:, 0].numpy(), [2.116, 2.3, 0.99, 1.0, 3.1], rtol=1e-6)
+    assert advantages.dtype == returns.dtype == np.float32
+    np.testing.assert_allclose(advantages, GAE_ADVANTAGES, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(returns, np.add(GAE_ADVANTAGES, GAE_VALUES), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(returns[:, 0], [2.116, 2.3, 0.99, 1.0, 3.1], rtol=1e-6)
 
 
 @by_name(PPO_MODULES)
@@ -271,11 +351,10 @@ def test_compute_gae_does_not_bootstrap_across_episode_ends(module):
     values = [[v0 - 3.0 * (t >= 2), v1] for t, (v0, v1) in enumerate(GAE_VALUES)]
     changed, _ = gae(module, rewards, values)
     torch.testing.assert_close(changed[:2, 0], advantages[:2, 0])
-    assert torch.all((changed[2:, 0] - advantages[2:, 0]).abs() > 1.0)
+    assert np.all(np.abs(changed[2:, 0] - advantages[2:, 0]) > 1.0)
     torch.testing.assert_close(changed[:, 1], advantages[:, 1])
-    t = torch.tensor
     shifted, _ = module.compute_gae(
-        t(GAE_REWARDS), t(GAE_VALUES), t(GAE_ENDS, dtype=torch.float32), t([13.0, 1.0]), 0.9, 0.8
+        f32(GAE_REWARDS), f32(GAE_VALUES), f32(GAE_ENDS), f32([13.0, 1.0]), 0.9, 0.8
     )
     torch.testing.assert_close(shifted[:4], advantages[:4])
     assert float(shifted[4, 0] - advantages[4, 0]) == pytest.approx(0.9 * 10.0, rel=1e-6)

@@ -207,20 +207,21 @@ def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
     torch.manual_seed(args.seed)
     agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.hidden_dim)
     nets = method_networks(module, script, args)
-    obs, actions = ns["obs"][:, 0], ns["actions"][:, 0]
+    # The rollout's numpy storage, one env: (T, ...) tensors.
+    obs, actions = torch.as_tensor(ns["obs"][:, 0]), torch.as_tensor(ns["actions"][:, 0])
+    stored_values, logprobs = torch.as_tensor(ns["values"][:, 0]), ns["b_logprobs"]
     with torch.no_grad():  # the replica collected this rollout
-        torch.testing.assert_close(agent.get_value(obs)[:, 0], ns["values"][:, 0])
+        torch.testing.assert_close(agent.get_value(obs)[:, 0], stored_values)
         log_pi = torch.log_softmax(agent.actor(agent.encoder(obs)), dim=-1)
         rows = torch.arange(len(actions))
-        torch.testing.assert_close(log_pi[rows, actions], ns["logprobs"][:, 0])
+        torch.testing.assert_close(log_pi[rows, actions], logprobs)
         cdf = log_pi.exp().cumsum(dim=-1)
         uniform = torch.cat([torch.rand(1, 1) for _ in range(len(actions))]) * cdf[:, -1:]
         assert torch.equal((cdf < uniform).sum(dim=-1), actions)
-        next_value = agent.get_value(ns["next_obs"])[:, 0]
-    values = ns["values"][:, 0]
-    advantages = hand_gae(
-        ns["rewards"][:, 0], values, ns["episode_ends"][:, 0], next_value[0], args.gamma, 0.95
-    )
+        next_value = agent.get_value(torch.as_tensor(ns["next_obs"]))[:, 0]
+    values = stored_values
+    rewards, ends = torch.as_tensor(ns["rewards"][:, 0]), torch.as_tensor(ns["episode_ends"][:, 0])
+    advantages = hand_gae(rewards, values, ends, next_value[0], args.gamma, 0.95)
     returns = advantages + values
     params = [*agent.parameters(), *(p for net in nets.values() for p in net.parameters())]
     optimizer = torch.optim.Adam(params, lr=LOOP["lr"], eps=1e-5)
@@ -231,16 +232,16 @@ def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
         np.random.shuffle(order)
         for start in range(0, LOOP["steps"], size):
             i = torch.as_tensor(order[start : start + size])
-            mb = (obs[i], actions[i], ns["logprobs"][i, 0], advantages[i], returns[i], values[i])
+            mb = (obs[i], actions[i], logprobs[i], advantages[i], returns[i], values[i])
             loss, _, _ = hand_ppo_loss(agent, *mb, args)
             if script in METHODS:
                 stored = {
                     "obs": obs[i],
                     "actions": actions[i],
-                    "next_obs": ns["next_obs_buf"][i, 0],
+                    "next_obs": torch.as_tensor(ns["next_obs_buf"][:, 0])[i],
                 }
                 if script == DBC:
-                    stored["env_rewards"] = ns["env_rewards"][i, 0]
+                    stored["env_rewards"] = torch.as_tensor(ns["env_rewards"][:, 0])[i]
                 perm = torch.randperm(size)
                 loss = loss + METHODS[script][1](agent, nets, stored, args, perm, aggregating)
             optimizer.zero_grad()

@@ -272,12 +272,24 @@ PPO_RULES = [
     ),
     ("vf-coef", "v_loss * args.vf_coef", "v_loss"),
     # optimizer step
-    ("no-grad-clip", "nn.utils.clip_grad_norm_(params, args.max_grad_norm)", "pass"),
+    ("no-grad-clip", "clip_grad_norm(params, args.max_grad_norm)", "pass"),
     (
         "grad-clip-norm",
-        "nn.utils.clip_grad_norm_(params, args.max_grad_norm)",
-        "nn.utils.clip_grad_norm_(params, 10 * args.max_grad_norm)",
+        "clip_grad_norm(params, args.max_grad_norm)",
+        "clip_grad_norm(params, 10 * args.max_grad_norm)",
     ),
+    (
+        "grad-clip-scales-up",
+        "torch.clamp(max_norm / (norm + 1e-6), max=1.0)",
+        "(max_norm / (norm + 1e-6))",
+    ),
+    # the rollout's numpy policy (SPEC 6: actions sampled from pi, as the torch forward does)
+    (
+        "rollout-sampling-reversed",
+        "(cdf < uniform * cdf[:, -1:]).sum(axis=-1)",
+        "(cdf > uniform * cdf[:, -1:]).sum(axis=-1)",
+    ),
+    ("rollout-value-from-policy-head", "w, b = self.layers[3]", "w, b = self.layers[2]"),
     ("adam-eps", "eps=1e-5", "eps=1e-8"),
     ("epochs", "for _epoch in range(args.update_epochs):", "for _epoch in range(1):"),
     ("no-shuffle", "np.random.shuffle(b_inds)", "pass"),
@@ -320,7 +332,7 @@ RAPID_RULES = [
     (
         "imitation-clipped",
         "il_loss.backward()\n            optimizer.step()",
-        "il_loss.backward()\n            nn.utils.clip_grad_norm_(params, args.max_grad_norm)\n            optimizer.step()",
+        "il_loss.backward()\n            clip_grad_norm(params, args.max_grad_norm)\n            optimizer.step()",
     ),
 ]
 

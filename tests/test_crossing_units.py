@@ -1,6 +1,7 @@
 """Unit tests of the crossing scripts' module-level functions (SPEC sections 2.2, 6, 7, 8, 9):
-argument checks, vector envs and evaluation, the agent, GAE, RAPID's ranking buffer and
-imitation loss, DBC's losses and DeePS's policy distance, metric and loss, against hand values."""
+argument checks, vector envs and evaluation, the agent and its numpy rollout policy, gradient
+clipping, GAE, RAPID's ranking buffer and imitation loss, DBC's losses and DeePS's policy
+distance, metric and loss, against hand values."""
 
 from __future__ import annotations
 

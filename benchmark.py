@@ -37,7 +37,7 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import tyro
@@ -1347,6 +1347,11 @@ def write_diagnostics_report(
     return out_md
 
 
+def _hint(metavar: str, default: str):
+    """A flag whose None default means something: its metavar and what the default is."""
+    return tyro.conf.arg(metavar=metavar, help_behavior_hint=f"(default: {default})")
+
+
 @dataclass
 class Run:
     """Run an experiment's grid (skipping finished runs)."""
@@ -1359,12 +1364,14 @@ class Run:
     """parallel runs (one torch thread each)"""
     root: str = "bench_runs"
     """where the run folders and logs go"""
-    noise_levels: Optional[tuple[float, ...]] = None
-    """cartpole noise levels (default: 0.0 0.1 0.2 0.5 1.0)"""
-    total_timesteps: Optional[int] = None
+    noise_levels: Annotated[
+        Optional[tuple[float, ...]], _hint("SIGMA [SIGMA ...]", "the grid's")
+    ] = None
+    """cartpole noise levels"""
+    total_timesteps: Annotated[Optional[int], _hint("STEPS", "each script's own")] = None
     """override every script's run length (for a smaller sweep; the run names record it)"""
-    methods: Optional[tuple[str, ...]] = None
-    """a subset of the experiment's methods (default: all)"""
+    methods: Annotated[Optional[tuple[str, ...]], _hint("METHOD [METHOD ...]", "all")] = None
+    """a subset of the experiment's methods"""
     first_seed: int = 1
     """first seed (to split seeds over machines)"""
     dry_run: bool = False
@@ -1373,16 +1380,16 @@ class Run:
     """local: a pool of `workers` processes here; slurm: one Slurm job array (via submitit)"""
     wait: bool = False
     """slurm: wait for the jobs to end, then list the failed runs"""
-    slurm_partition: Optional[str] = None
-    """slurm: the partition (default: the cluster's default partition)"""
+    slurm_partition: Annotated[Optional[str], _hint("NAME", "the cluster's")] = None
+    """slurm: the partition"""
     slurm_time: int = 1440
     """slurm: time limit of each run's job, in minutes"""
     slurm_cpus_per_task: int = 1
     """slurm: CPUs of each run's job (its torch threads)"""
-    slurm_mem: Optional[str] = None
-    """slurm: memory of each run's job, e.g. 4G (default: the cluster's default)"""
-    slurm_array_parallelism: Optional[int] = None
-    """slurm: at most this many runs of the array at once (default: submitit's, 256)"""
+    slurm_mem: Annotated[Optional[str], _hint("MEM", "the cluster's")] = None
+    """slurm: memory of each run's job, e.g. 4G"""
+    slurm_array_parallelism: Annotated[Optional[int], _hint("N", "submitit's, 256")] = None
+    """slurm: at most this many runs of the array at once"""
     slurm_additional: tuple[str, ...] = ()
     """slurm: other sbatch options as key=value items, e.g. account=myproject qos=low"""
 
@@ -1397,7 +1404,7 @@ class Report:
     """where the run folders are"""
     out_dir: str = "results"
     """where results/<experiment>.md and .png go"""
-    total_timesteps: Optional[int] = None
+    total_timesteps: Annotated[Optional[int], _hint("STEPS", "the full-length runs")] = None
     """report the `run --total-timesteps N` sweep instead of the full-length runs"""
 
 

@@ -829,3 +829,13 @@ def test_noise_frontier_report_plots_return_against_noise(tmp_path):
     assert table_row(text, "SAC, α₀ = 1")[1:4] == ["**200.0 (0.0)**", "**10.0 (0.0)**", "1"]
     assert table_row(text, "DeePS, 32 dims")[1:3] == ["150.0 (0.0)", "–"]
     assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000
+
+
+@pytest.mark.parametrize("subcommand", ["run", "report", "diagnostics", "speed"])
+def test_help_names_each_value_and_default(subcommand, capsys):
+    """`--help` shows a metavar and a meaning for every flag, never tyro's `{None}|` type."""
+    with pytest.raises(SystemExit):
+        benchmark.main([subcommand, "--help"])
+    text = capsys.readouterr().out
+    assert "--experiment" in text or subcommand == "speed"
+    assert "{None}" not in text and "(default: None)" not in text

@@ -87,17 +87,17 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient clipping norm of the PPO update"""
-    hidden_dim: int = 64
+    feature_dim: int = 64
     """width of the two tanh layers of the encoder phi"""
     train_return_window: int = 100
     """charts/train_return is the mean return of this many last training episodes"""
     eval_frequency: int = 50_000
     """evaluate on the test layouts every this many steps (and at the end)"""
-    eval_episodes_per_layout: int = 10
+    eval_episodes: int = 10
     """test episodes per test layout, all run as one batched vector env"""
     unseen_eval_frequency: int = 500_000
     """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
-    unseen_episodes_per_layout: int = 10
+    unseen_eval_episodes: int = 10
     """sampled-action episodes per unseen layout (one more takes the most likely action)"""
     diagnostics_frequency: int = 10
     """measure each loss term's gradient on the encoder every this many iterations"""
@@ -121,12 +121,12 @@ POSITIVE_ARGS = (
     "num_steps",
     "num_minibatches",
     "update_epochs",
-    "hidden_dim",
+    "feature_dim",
     "train_return_window",
     "eval_frequency",
-    "eval_episodes_per_layout",
+    "eval_episodes",
     "unseen_eval_frequency",
-    "unseen_episodes_per_layout",
+    "unseen_eval_episodes",
     "diagnostics_frequency",
     "transition_hidden_dim",
 )
@@ -185,16 +185,16 @@ def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 
 class Agent(nn.Module):
     """Encoder phi: 147 -> 64 -> 64 tanh, shared by the policy head (7) and the value head (1)."""
 
-    def __init__(self, obs_dim: int, num_actions: int, hidden_dim: int = 64):
+    def __init__(self, obs_dim: int, num_actions: int, feature_dim: int = 64):
         super().__init__()
         self.encoder = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden_dim)),
+            layer_init(nn.Linear(obs_dim, feature_dim)),
             nn.Tanh(),
-            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
             nn.Tanh(),
         )
-        self.actor = layer_init(nn.Linear(hidden_dim, num_actions), std=0.01)
-        self.critic = layer_init(nn.Linear(hidden_dim, 1), std=1.0)
+        self.actor = layer_init(nn.Linear(feature_dim, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(feature_dim, 1), std=1.0)
 
     def get_value(self, x: torch.Tensor) -> torch.Tensor:
         return self.critic(self.encoder(x))
@@ -406,33 +406,47 @@ def bisimulation_loss(h: torch.Tensor, target: torch.Tensor, perm: torch.Tensor)
 
 
 def representation_losses(
-    h: torch.Tensor,
-    next_h: torch.Tensor,
-    actions: torch.Tensor,
-    rewards: torch.Tensor,
+    batch: dict[str, torch.Tensor],
+    agent: Agent,
     transition_model: TransitionModel,
     reward_decoder: RewardDecoder,
     gamma: float,
     perm: torch.Tensor,
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """DBC's bisimulation, forward-model and reward losses on a minibatch, and the metric's
-    diagnostics; next_h carries no gradient."""
-    pred_next_h = transition_model(h, actions)
+) -> dict[str, torch.Tensor]:
+    """DBC's bisimulation, forward-model and reward losses on a minibatch, unweighted; batch["h"]
+    is phi(obs) from the PPO loss, so that both losses share one graph."""
+    h = batch["h"]
     with torch.no_grad():
-        target = bisimulation_target(rewards[:, None], pred_next_h, gamma, perm)
-    losses = {
+        next_h = agent.encoder(batch["next_obs"])
+    pred_next_h = transition_model(h, batch["actions"])
+    with torch.no_grad():
+        target = bisimulation_target(batch["rewards"], pred_next_h, gamma, perm)
+    return {
         "bisim_loss": bisimulation_loss(h, target, perm),
         "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
-        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), rewards[:, None]),
+        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), batch["rewards"]),
     }
-    with torch.no_grad():
-        metric = {
-            "learned_distance": F.smooth_l1_loss(h, h[perm]),
-            "target": target.mean(),
-            "reward_distance": (rewards - rewards[perm]).abs().mean(),
-            "embedding_std": h.std(dim=0).mean(),
-        }
-    return losses, metric
+
+
+@torch.no_grad()
+def metric_diagnostics(
+    batch: dict[str, torch.Tensor],
+    agent: Agent,
+    transition_model: TransitionModel,
+    reward_decoder: RewardDecoder,
+    gamma: float,
+    perm: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """The metric's batch means on the pairs of representation_losses (same arguments): learned
+    distance, target, reward distance and the embedding's spread (diagnostics)."""
+    h, rewards = batch["h"], batch["rewards"]
+    target = bisimulation_target(rewards, transition_model(h, batch["actions"]), gamma, perm)
+    return {
+        "learned_distance": F.smooth_l1_loss(h, h[perm]),
+        "target": target.mean(),
+        "reward_distance": (rewards - rewards[perm]).abs().mean(),
+        "embedding_std": h.std(dim=0).mean(),
+    }
 
 
 def encoder_grad_norms(
@@ -498,22 +512,20 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
-    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes_per_layout)]
+    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
     eval_envs = make_vector_env(test_layouts)
     # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
     unseen = envs.ALL_UNSEEN_LAYOUTS
-    unseen_envs = make_vector_env(
-        [(k,) for k in unseen for _ in range(args.unseen_episodes_per_layout)]
-    )
+    unseen_envs = make_vector_env([(k,) for k in unseen for _ in range(args.unseen_eval_episodes)])
     greedy_envs = make_vector_env([(k,) for k in unseen])
     train_envs.action_space.seed(args.seed)
     obs_dim = train_envs.single_observation_space.shape[0]
     num_actions = train_envs.single_action_space.n
 
-    agent = Agent(obs_dim, num_actions, args.hidden_dim).to(device)
+    agent = Agent(obs_dim, num_actions, args.feature_dim).to(device)
     # DBC: forward model and reward decoder, trained with the agent by one optimizer.
-    transition_model = TransitionModel(args.hidden_dim, num_actions, args.transition_hidden_dim)
-    reward_decoder = RewardDecoder(args.hidden_dim, args.transition_hidden_dim)
+    transition_model = TransitionModel(args.feature_dim, num_actions, args.transition_hidden_dim)
+    reward_decoder = RewardDecoder(args.feature_dim, args.transition_hidden_dim)
     transition_model, reward_decoder = transition_model.to(device), reward_decoder.to(device)
     params = [*agent.parameters(), *transition_model.parameters(), *reward_decoder.parameters()]
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
@@ -543,6 +555,7 @@ if __name__ == "__main__":
     next_obs, _ = train_envs.reset(seed=args.seed)
 
     for iteration in range(1, num_iterations + 1):
+        # ALGO LOGIC: rollout (num_steps steps of each env)
         # The rollout's policy in numpy, sampling from torch's generator one uniform per env and
         # step, in the order Agent.get_action_and_value draws them.
         policy = RolloutPolicy(agent)
@@ -591,7 +604,7 @@ if __name__ == "__main__":
         b_advantages = torch.as_tensor(advantages.reshape(-1), device=device)
         b_returns = torch.as_tensor(returns.reshape(-1), device=device)
         b_next_obs = torch.as_tensor(next_obs_buf.reshape((-1, obs_dim)), device=device)
-        b_env_rewards = torch.as_tensor(env_rewards.reshape(-1), device=device)
+        b_env_rewards = torch.as_tensor(env_rewards.reshape((-1, 1)), device=device)
 
         # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
         b_inds = np.arange(batch_size)
@@ -613,18 +626,15 @@ if __name__ == "__main__":
                 )
                 clipfracs.append(ppo_stats.pop("clipfrac"))
                 # DBC: bisimulation + forward model + reward decoder on the same minibatch.
-                with torch.no_grad():
-                    next_h = agent.encoder(b_next_obs[mb_inds])
+                batch = {
+                    "h": h,
+                    "actions": b_actions[mb_inds],
+                    "next_obs": b_next_obs[mb_inds],
+                    "rewards": b_env_rewards[mb_inds],
+                }
                 perm = torch.randperm(len(mb_inds), device=device)
-                repr_losses, metric = representation_losses(
-                    h,
-                    next_h,
-                    b_actions[mb_inds],
-                    b_env_rewards[mb_inds],
-                    transition_model,
-                    reward_decoder,
-                    args.gamma,
-                    perm,
+                repr_losses = representation_losses(
+                    batch, agent, transition_model, reward_decoder, args.gamma, perm
                 )
                 terms = {
                     "rl_loss": loss,
@@ -632,9 +642,14 @@ if __name__ == "__main__":
                     "transition_loss": args.transition_coef * repr_losses["transition_loss"],
                     "reward_loss": args.reward_coef * repr_losses["reward_loss"],
                 }
-                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration.
+                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration;
+                # the metric's means on the iteration's last minibatch (logged once per iteration).
                 if measure and _epoch == 0 and start == 0:
                     grad_norms = encoder_grad_norms(terms, agent.encoder)
+                if _epoch == args.update_epochs - 1 and start + minibatch_size == batch_size:
+                    metric = metric_diagnostics(
+                        batch, agent, transition_model, reward_decoder, args.gamma, perm
+                    )
                 loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()

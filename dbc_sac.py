@@ -115,10 +115,12 @@ class Args:
     # DBC (SPEC 4)
     bisim_coef: float = 0.5
     """weight of the bisimulation loss in the representation loss"""
+    transition_coef: float = 1.0
+    """weight of the forward-model loss in the representation loss"""
     encoder_lr: float = 1e-3
     """learning rate of the representation optimizer (encoder)"""
-    decoder_lr: float = 1e-3
-    """learning rate of the forward model and reward decoder"""
+    model_lr: float = 1e-3
+    """learning rate of the forward model and reward decoder (DBC's reference calls it decoder_lr)"""
     transition_hidden_dim: int = 512
     """hidden width of the forward model and reward decoder"""
     intrinsic_reward: bool = False
@@ -149,7 +151,7 @@ POSITIVE_ARGS = (
     "target_network_frequency",
     "lr_decay",
     "encoder_lr",
-    "decoder_lr",
+    "model_lr",
     "transition_hidden_dim",
 )
 
@@ -165,6 +167,7 @@ def check_args(args: Args) -> list[str]:
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
         "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         "bisim_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_cap": (lambda v: v >= 0.0, "be >= 0"),
         **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
@@ -336,33 +339,46 @@ def bisimulation_loss(h: torch.Tensor, target: torch.Tensor, perm: torch.Tensor)
 
 
 def representation_losses(
-    data: dict[str, torch.Tensor],
+    batch: dict[str, torch.Tensor],
     encoder: Encoder,
     transition_model: TransitionModel,
     reward_decoder: RewardDecoder,
     gamma: float,
     perm: torch.Tensor,
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """DBC's bisimulation, forward-model and reward losses on a batch, and the metric's diagnostics."""
-    h = encoder(data["obs"])
+) -> dict[str, torch.Tensor]:
+    """DBC's bisimulation, forward-model and reward losses on a batch, unweighted."""
+    h = encoder(batch["obs"])
     with torch.no_grad():
-        next_h = encoder(data["next_obs"])
-    pred_next_h = transition_model(h, data["actions"])
+        next_h = encoder(batch["next_obs"])
+    pred_next_h = transition_model(h, batch["actions"])
     with torch.no_grad():
-        target = bisimulation_target(data["rewards"], pred_next_h, gamma, perm)
-    losses = {
+        target = bisimulation_target(batch["rewards"], pred_next_h, gamma, perm)
+    return {
         "bisim_loss": bisimulation_loss(h, target, perm),
         "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
-        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), data["rewards"]),
+        "reward_loss": F.mse_loss(reward_decoder(pred_next_h), batch["rewards"]),
     }
-    with torch.no_grad():
-        metric = {
-            "learned_distance": F.smooth_l1_loss(h, h[perm]),
-            "target": target.mean(),
-            "reward_distance": (data["rewards"] - data["rewards"][perm]).abs().mean(),
-            "embedding_std": h.std(dim=0).mean(),
-        }
-    return losses, metric
+
+
+@torch.no_grad()
+def metric_diagnostics(
+    batch: dict[str, torch.Tensor],
+    encoder: Encoder,
+    transition_model: TransitionModel,
+    reward_decoder: RewardDecoder,
+    gamma: float,
+    perm: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """The metric's batch means on the pairs of representation_losses (same arguments): learned
+    distance, target, reward distance and the embedding's spread (diagnostics)."""
+    h, rewards = encoder(batch["obs"]), batch["rewards"]
+    target = bisimulation_target(rewards, transition_model(h, batch["actions"]), gamma, perm)
+    return {
+        "learned_distance": F.smooth_l1_loss(h, h[perm]),
+        "target": target.mean(),
+        "reward_distance": (rewards - rewards[perm]).abs().mean(),
+        "embedding_std": h.std(dim=0).mean(),
+    }
 
 
 def encoder_grad_norms(
@@ -589,12 +605,12 @@ if __name__ == "__main__":
     ).to(device)
     reward_decoder = RewardDecoder(args.feature_dim, args.transition_hidden_dim).to(device)
     encoder_optimizer = optim.Adam(encoder.parameters(), lr=args.encoder_lr, fused=True)
-    decoder_optimizer = optim.Adam(
+    model_optimizer = optim.Adam(
         [*transition_model.parameters(), *reward_decoder.parameters()],
-        lr=args.decoder_lr,
+        lr=args.model_lr,
         fused=True,
     )
-    optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, decoder_optimizer]
+    optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, model_optimizer]
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
     start_time, eval_time = time.time(), 0.0
@@ -686,22 +702,25 @@ if __name__ == "__main__":
 
                 # DBC: representation step, 0.5 * bisimulation + forward model + reward decoder.
                 perm = torch.randperm(args.batch_size, device=device)
-                repr_losses, metric = representation_losses(
+                repr_losses = representation_losses(
                     data, encoder, transition_model, reward_decoder, args.gamma, perm
                 )
                 repr_terms = {
                     "bisim_loss": args.bisim_coef * repr_losses["bisim_loss"],
-                    "transition_loss": repr_losses["transition_loss"],
+                    "transition_loss": args.transition_coef * repr_losses["transition_loss"],
                     "reward_loss": repr_losses["reward_loss"],
                 }
                 repr_loss = sum(repr_terms.values())
                 if log_now:
                     grad_norms.update(encoder_grad_norms(repr_terms, encoder))
+                    metric = metric_diagnostics(
+                        data, encoder, transition_model, reward_decoder, args.gamma, perm
+                    )
                 encoder_optimizer.zero_grad()
-                decoder_optimizer.zero_grad()
+                model_optimizer.zero_grad()
                 repr_loss.backward()
                 encoder_optimizer.step()
-                decoder_optimizer.step()
+                model_optimizer.step()
 
                 if num_updates % args.policy_frequency == 0:
                     actor_loss, alpha_loss = actor_and_alpha_losses(

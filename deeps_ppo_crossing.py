@@ -89,17 +89,17 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient clipping norm of the PPO update"""
-    hidden_dim: int = 64
+    feature_dim: int = 64
     """width of the two tanh layers of the encoder phi"""
     train_return_window: int = 100
     """charts/train_return is the mean return of this many last training episodes"""
     eval_frequency: int = 50_000
     """evaluate on the test layouts every this many steps (and at the end)"""
-    eval_episodes_per_layout: int = 10
+    eval_episodes: int = 10
     """test episodes per test layout, all run as one batched vector env"""
     unseen_eval_frequency: int = 500_000
     """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
-    unseen_episodes_per_layout: int = 10
+    unseen_eval_episodes: int = 10
     """sampled-action episodes per unseen layout (one more takes the most likely action)"""
     diagnostics_frequency: int = 10
     """measure each loss term's gradient on the encoder every this many iterations"""
@@ -139,12 +139,12 @@ POSITIVE_ARGS = (
     "num_steps",
     "num_minibatches",
     "update_epochs",
-    "hidden_dim",
+    "feature_dim",
     "train_return_window",
     "eval_frequency",
-    "eval_episodes_per_layout",
+    "eval_episodes",
     "unseen_eval_frequency",
-    "unseen_episodes_per_layout",
+    "unseen_eval_episodes",
     "diagnostics_frequency",
     "ranking_buffer_size",
     "imitation_batch_size",
@@ -210,16 +210,16 @@ def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 
 class Agent(nn.Module):
     """Encoder phi: 147 -> 64 -> 64 tanh, shared by the policy head (7) and the value head (1)."""
 
-    def __init__(self, obs_dim: int, num_actions: int, hidden_dim: int = 64):
+    def __init__(self, obs_dim: int, num_actions: int, feature_dim: int = 64):
         super().__init__()
         self.encoder = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden_dim)),
+            layer_init(nn.Linear(obs_dim, feature_dim)),
             nn.Tanh(),
-            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
             nn.Tanh(),
         )
-        self.actor = layer_init(nn.Linear(hidden_dim, num_actions), std=0.01)
-        self.critic = layer_init(nn.Linear(hidden_dim, 1), std=1.0)
+        self.actor = layer_init(nn.Linear(feature_dim, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(feature_dim, 1), std=1.0)
 
     def get_value(self, x: torch.Tensor) -> torch.Tensor:
         return self.critic(self.encoder(x))
@@ -385,97 +385,69 @@ class RankingBuffer:
     Rows of an episode share its score. At each insert all retained scores are recomputed (N
     changed) and only the best `capacity` rows are kept (ties keep the older rows), so at most
     the lowest-ranked retained episode is cut; its global score is then over its retained rows.
-    Observations are hashed once to 64-bit keys (a random linear hash of their integer codes,
-    so a collision has probability about 2^-60 per pair) and each distinct key gets a stable
-    id. Everything is vectorized with numpy: no Python loop over rows.
+    Each distinct observation gets an id (a dict keyed by its bytes) and is stored once; a row
+    holds its observation's id.
     """
 
     def __init__(self, capacity: int, obs_dim: int, coefs=(1.0, 0.1, 0.001), seed: int = 0):
         self.capacity, self.coefs = capacity, coefs
         self.rng = np.random.default_rng(seed)
-        self._obs = np.zeros((capacity, obs_dim), dtype=np.float32)  # storage slots
-        self._actions = np.zeros(capacity, dtype=np.int64)
-        self._used = np.zeros(capacity, dtype=bool)
+        self.ids: dict[bytes, int] = {}  # observation -> id
+        self.counts = np.zeros(0, dtype=np.int64)  # N(o) by id
+        self.id_obs = np.zeros((1, obs_dim), dtype=np.float32)  # observation by id (grows x2)
         # One entry per retained row, in insertion order.
-        self.slots = np.zeros(0, dtype=np.int64)
         self.obs_ids = np.zeros(0, dtype=np.int64)
+        self.actions = np.zeros(0, dtype=np.int64)
         self.episode = np.zeros(0, dtype=np.int64)
         self.returns = np.zeros(0)
         self.local = np.zeros(0)
         self.scores = np.zeros(0)
-        # Sorted observation keys, their stable ids, and N(o) by id.
-        self._keys = np.zeros(0, dtype=np.uint64)
-        self._hash_weights = (
-            np.random.default_rng(2021).integers(1, 2**63, obs_dim, dtype=np.uint64) * 2 + 1
-        )
-        self._key_ids = np.zeros(0, dtype=np.int64)
-        self.counts = np.zeros(0, dtype=np.int64)
         self.num_episodes = 0
 
     def __len__(self) -> int:
-        return len(self.slots)
+        return len(self.obs_ids)
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.id_obs[self.obs_ids]
 
     def observation_ids(self, obs: np.ndarray) -> np.ndarray:
         """Stable integer id of each observation row; unseen observations get new ids."""
-        keys = (obs.astype(np.int64).astype(np.uint64) * self._hash_weights).sum(
-            axis=1, dtype=np.uint64
-        )
-        unique, inverse = np.unique(keys, return_inverse=True)
-        pos = np.searchsorted(self._keys, unique)
-        known = pos < len(self._keys)
-        known[known] = self._keys[pos[known]] == unique[known]
-        new_ids = np.arange(len(self.counts), len(self.counts) + int((~known).sum()))
-        self._keys = np.insert(self._keys, pos[~known], unique[~known])
-        self._key_ids = np.insert(self._key_ids, pos[~known], new_ids)
-        self.counts = np.concatenate([self.counts, np.zeros(len(new_ids), dtype=np.int64)])
-        return self._key_ids[np.searchsorted(self._keys, unique)][inverse.ravel()]
+        obs = np.asarray(obs, dtype=np.float32)
+        ids = np.array([self.ids.setdefault(o.tobytes(), len(self.ids)) for o in obs], np.int64)
+        if len(self.ids) > len(self.id_obs):
+            self.id_obs = np.resize(self.id_obs, (2 * len(self.ids), obs.shape[1]))
+        self.id_obs[ids] = obs
+        self.counts = np.pad(self.counts, (0, len(self.ids) - len(self.counts)))
+        return ids
 
     def insert(self, obs: np.ndarray, actions: np.ndarray, episode_return: float) -> None:
         """Adds one finished episode, recomputes every score and keeps the best rows."""
         ids = self.observation_ids(obs)
         np.add.at(self.counts, ids, 1)
-        if len(self.slots) + len(ids) > len(self._obs):  # room for the episode before the cut
-            grow = len(self.slots) + len(ids) - len(self._obs)
-            self._obs = np.concatenate(
-                [self._obs, np.zeros((grow, self._obs.shape[1]), np.float32)]
-            )
-            self._actions = np.concatenate([self._actions, np.zeros(grow, dtype=np.int64)])
-            self._used = np.concatenate([self._used, np.zeros(grow, dtype=bool)])
-        slots = np.flatnonzero(~self._used)[: len(ids)]
-        self._obs[slots], self._actions[slots], self._used[slots] = obs, actions, True
         n = len(ids)
-        self.slots = np.concatenate([self.slots, slots])
         self.obs_ids = np.concatenate([self.obs_ids, ids])
+        self.actions = np.concatenate([self.actions, actions])
         self.episode = np.concatenate([self.episode, np.full(n, self.num_episodes)])
         self.returns = np.concatenate([self.returns, np.full(n, float(episode_return))])
         self.local = np.concatenate([self.local, np.full(n, len(np.unique(ids)) / n)])
         self.num_episodes += 1
-        # Global score per retained episode: rows are grouped by episode in insertion order.
-        starts = np.flatnonzero(np.r_[True, self.episode[1:] != self.episode[:-1]])
-        lengths = np.diff(np.r_[starts, len(self.episode)])
+        # Global score per retained episode (its rows are contiguous, in insertion order).
+        _, starts, lengths = np.unique(self.episode, return_index=True, return_counts=True)
         novelty = np.add.reduceat(1.0 / np.sqrt(self.counts[self.obs_ids]), starts) / lengths
         w_return, w_local, w_global = self.coefs
         self.scores = (
             w_return * self.returns + w_local * self.local + w_global * np.repeat(novelty, lengths)
         )
-        if len(self.scores) > self.capacity:
+        if len(self.scores) > self.capacity:  # the best rows, in insertion order
             keep = np.sort(np.argsort(-self.scores, kind="stable")[: self.capacity])
-            self._used[np.setdiff1d(self.slots, self.slots[keep], assume_unique=True)] = False
-            for name in ("slots", "obs_ids", "episode", "returns", "local", "scores"):
+            for name in ("obs_ids", "actions", "episode", "returns", "local", "scores"):
                 setattr(self, name, getattr(self, name)[keep])
 
     def sample(self, batch_size: int) -> tuple[np.ndarray, np.ndarray]:
         """`batch_size` rows drawn uniformly with replacement: (observations, actions)."""
-        slots = self.slots[self.rng.integers(0, len(self.slots), size=batch_size)]
-        return self._obs[slots], self._actions[slots]
-
-    @property
-    def obs(self) -> np.ndarray:
-        return self._obs[self.slots]
-
-    @property
-    def actions(self) -> np.ndarray:
-        return self._actions[self.slots]
+        rows = self.rng.integers(0, len(self), size=batch_size)
+        return self.id_obs[self.obs_ids[rows]], self.actions[rows]
 
 
 def imitation_loss(agent: Agent, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -520,8 +492,9 @@ class Projection(nn.Module):
         return self.net(h)
 
 
-def total_variation(probs_i: torch.Tensor, probs_j: torch.Tensor) -> torch.Tensor:
-    """Policy distance D_ij = 1/2 sum_a |pi(a|s_i) - pi(a|s_j)|, in [0, 1]."""
+def policy_distance(probs_i: torch.Tensor, probs_j: torch.Tensor) -> torch.Tensor:
+    """PSM's DIST between the policies: the total variation distance
+    D_ij = 1/2 sum_a |pi(a|s_i) - pi(a|s_j)|, in [0, 1]."""
     return 0.5 * (probs_i - probs_j).abs().sum(dim=-1)
 
 
@@ -557,7 +530,7 @@ def deeps_target(
 
     target_ij = (1 - gamma) * D_ij + gamma * W_ij,   D the total variation, W of next_z (B, A, K).
     """
-    policy_dist = total_variation(probs, probs[perm])
+    policy_dist = policy_distance(probs, probs[perm])
     next_dist = expected_next_distance(probs, probs[perm], next_z, next_z[perm])
     return (1 - gamma) * policy_dist + gamma * next_dist
 
@@ -568,36 +541,53 @@ def deeps_loss(z: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> tor
 
 
 def representation_losses(
-    h: torch.Tensor,
-    next_h: torch.Tensor,
-    actions: torch.Tensor,
-    probs: torch.Tensor,
+    batch: dict[str, torch.Tensor],
+    agent: Agent,
     transition_model: TransitionModel,
     projection: Projection,
     gamma: float,
     perm: torch.Tensor,
-    aggregating: bool,
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """Forward-model loss (always) and DeePS loss (from the switch on) on a minibatch, and the
-    metric's diagnostics; next_h and probs (the policy at h) carry no gradient."""
-    pred_next_h = transition_model(h, actions)
+    aggregating: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Forward-model loss (always) and DeePS loss (once aggregating) on a minibatch, unweighted;
+    batch["h"] is phi(obs) from the PPO loss, so that both losses share one graph."""
+    h = batch["h"]
+    with torch.no_grad():
+        next_h = agent.encoder(batch["next_obs"])
+    pred_next_h = transition_model(h, batch["actions"])
     losses = {"transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean()}
     if aggregating:
-        z = projection(h)
         with torch.no_grad():
+            probs = torch.softmax(agent.actor(h), dim=-1)
             target = deeps_target(probs, next_latents(transition_model, projection, h), gamma, perm)
-        losses["deeps_loss"] = deeps_loss(z, target, perm)
-    with torch.no_grad():
-        if not aggregating:  # psi only for the diagnostics: no graph before the switch
-            z = projection(h)
-        metric = {
-            "learned_distance": latent_distance(z, z[perm]).mean(),
-            "policy_distance": total_variation(probs, probs[perm]).mean(),
-            "embedding_std": z.std(dim=0).mean(),
-        }
-        if aggregating:
-            metric["target"] = target.mean()
-    return losses, metric
+        losses["deeps_loss"] = deeps_loss(projection(h), target, perm)
+    return losses
+
+
+@torch.no_grad()
+def metric_diagnostics(
+    batch: dict[str, torch.Tensor],
+    agent: Agent,
+    transition_model: TransitionModel,
+    projection: Projection,
+    gamma: float,
+    perm: torch.Tensor,
+    aggregating: bool = True,
+) -> dict[str, torch.Tensor]:
+    """The metric's batch means on the pairs of representation_losses (same arguments): learned
+    distance, policy distance, the embedding's spread, and once aggregating the target."""
+    h = batch["h"]
+    probs = torch.softmax(agent.actor(h), dim=-1)
+    z = projection(h)
+    metric = {
+        "learned_distance": latent_distance(z, z[perm]).mean(),
+        "policy_distance": policy_distance(probs, probs[perm]).mean(),
+        "embedding_std": z.std(dim=0).mean(),
+    }
+    if aggregating:
+        next_z = next_latents(transition_model, projection, h)
+        metric["target"] = deeps_target(probs, next_z, gamma, perm).mean()
+    return metric
 
 
 def encoder_grad_norms(
@@ -663,22 +653,20 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
-    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes_per_layout)]
+    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
     eval_envs = make_vector_env(test_layouts)
     # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
     unseen = envs.ALL_UNSEEN_LAYOUTS
-    unseen_envs = make_vector_env(
-        [(k,) for k in unseen for _ in range(args.unseen_episodes_per_layout)]
-    )
+    unseen_envs = make_vector_env([(k,) for k in unseen for _ in range(args.unseen_eval_episodes)])
     greedy_envs = make_vector_env([(k,) for k in unseen])
     train_envs.action_space.seed(args.seed)
     obs_dim = train_envs.single_observation_space.shape[0]
     num_actions = train_envs.single_action_space.n
 
-    agent = Agent(obs_dim, num_actions, args.hidden_dim).to(device)
+    agent = Agent(obs_dim, num_actions, args.feature_dim).to(device)
     # DeePS: forward model and projection, trained with the agent by one optimizer.
-    transition_model = TransitionModel(args.hidden_dim, num_actions, args.transition_hidden_dim)
-    projection = Projection(args.hidden_dim, args.projection_dim)
+    transition_model = TransitionModel(args.feature_dim, num_actions, args.transition_hidden_dim)
+    projection = Projection(args.feature_dim, args.projection_dim)
     transition_model, projection = transition_model.to(device), projection.to(device)
     params = [*agent.parameters(), *transition_model.parameters(), *projection.parameters()]
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
@@ -715,6 +703,7 @@ if __name__ == "__main__":
         finished_episodes = 0
         # DeePS: RAPID (imitation, ranking) until the switch, state aggregation after it.
         aggregating = global_step >= args.aggregation_start
+        # ALGO LOGIC: rollout (num_steps steps of each env)
         # The rollout's policy in numpy, sampling from torch's generator one uniform per env and
         # step, in the order Agent.get_action_and_value draws them.
         policy = RolloutPolicy(agent)
@@ -795,20 +784,10 @@ if __name__ == "__main__":
                 )
                 clipfracs.append(ppo_stats.pop("clipfrac"))
                 # DeePS: forward model always; the DeePS loss once aggregating.
-                with torch.no_grad():
-                    next_h = agent.encoder(b_next_obs[mb_inds])
-                    probs = torch.softmax(agent.actor(h), dim=-1)
+                batch = {"h": h, "actions": b_actions[mb_inds], "next_obs": b_next_obs[mb_inds]}
                 perm = torch.randperm(len(mb_inds), device=device)
-                repr_losses, metric = representation_losses(
-                    h,
-                    next_h,
-                    b_actions[mb_inds],
-                    probs,
-                    transition_model,
-                    projection,
-                    args.gamma,
-                    perm,
-                    aggregating,
+                repr_losses = representation_losses(
+                    batch, agent, transition_model, projection, args.gamma, perm, aggregating
                 )
                 terms = {
                     "rl_loss": loss,
@@ -816,9 +795,14 @@ if __name__ == "__main__":
                 }
                 if aggregating:
                     terms["deeps_loss"] = args.deeps_coef * repr_losses["deeps_loss"]
-                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration.
+                # Diagnostics: what each term pulls on phi, on one minibatch per measured iteration;
+                # the metric's means on the iteration's last minibatch (logged once per iteration).
                 if measure and _epoch == 0 and start == 0:
                     grad_norms = encoder_grad_norms(terms, agent.encoder)
+                if _epoch == args.update_epochs - 1 and start + minibatch_size == batch_size:
+                    metric = metric_diagnostics(
+                        batch, agent, transition_model, projection, args.gamma, perm, aggregating
+                    )
                 loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()

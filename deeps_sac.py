@@ -116,9 +116,11 @@ class Args:
     # DeePS (SPEC 5)
     deeps_coef: float = 0.5
     """weight of the DeePS loss in the representation loss"""
+    transition_coef: float = 1.0
+    """weight of the forward-model loss in the representation loss"""
     encoder_lr: float = 1e-3
     """learning rate of the representation optimizer (encoder and projection)"""
-    decoder_lr: float = 1e-3
+    model_lr: float = 1e-3
     """learning rate of the forward model"""
     transition_hidden_dim: int = 512
     """hidden width of the forward model"""
@@ -152,7 +154,7 @@ POSITIVE_ARGS = (
     "target_network_frequency",
     "lr_decay",
     "encoder_lr",
-    "decoder_lr",
+    "model_lr",
     "transition_hidden_dim",
     "projection_dim",
 )
@@ -169,6 +171,7 @@ def check_args(args: Args) -> list[str]:
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
         "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         "deeps_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_cap": (lambda v: v >= 0.0, "be >= 0"),
         **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
@@ -346,39 +349,64 @@ def deeps_loss(z: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> tor
     return (latent_distance(z, z[perm]) - target.detach()).pow(2).mean()
 
 
+def policy_target(
+    h: torch.Tensor,
+    transition_model: TransitionModel,
+    projection: nn.Module,
+    actor: Actor,
+    gamma: float,
+    perm: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """DeePS's target on the pairs of h and its policy distance D_ij (call without gradient)."""
+    mean, _ = actor(h)
+    policy_dist = policy_distance(mean, mean[perm])
+    # The next state under the policy's own action, not the buffer's (SPEC 5, Decision).
+    policy_next_z = projection(transition_model(h, torch.tanh(mean)))
+    return deeps_target(policy_next_z, policy_dist, gamma, perm), policy_dist
+
+
 def representation_losses(
-    data: dict[str, torch.Tensor],
+    batch: dict[str, torch.Tensor],
     encoder: Encoder,
     transition_model: TransitionModel,
     projection: nn.Module,
     actor: Actor,
     gamma: float,
     perm: torch.Tensor,
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """DeePS's loss and the forward-model loss on a batch, and the metric's diagnostics."""
-    h = encoder(data["obs"])
+) -> dict[str, torch.Tensor]:
+    """DeePS's loss and the forward-model loss on a batch, unweighted."""
+    h = encoder(batch["obs"])
     with torch.no_grad():
-        next_h = encoder(data["next_obs"])
-        mean, _ = actor(h)
-        policy_dist = policy_distance(mean, mean[perm])
-        # The next state under the policy's own action, not the buffer's (SPEC 5, Decision).
-        target = deeps_target(
-            projection(transition_model(h, torch.tanh(mean))), policy_dist, gamma, perm
-        )
-    pred_next_h = transition_model(h, data["actions"])  # T is trained on the buffer's actions
-    z = projection(h)
-    losses = {
-        "deeps_loss": deeps_loss(z, target, perm),
+        next_h = encoder(batch["next_obs"])
+        target, _ = policy_target(h, transition_model, projection, actor, gamma, perm)
+    pred_next_h = transition_model(h, batch["actions"])  # T is trained on the buffer's actions
+    return {
+        "deeps_loss": deeps_loss(projection(h), target, perm),
         "transition_loss": 0.5 * (pred_next_h - next_h).pow(2).mean(),
     }
-    with torch.no_grad():
-        metric = {
-            "learned_distance": latent_distance(z, z[perm]).mean(),
-            "target": target.mean(),
-            "policy_distance": policy_dist.mean(),
-            "embedding_std": z.std(dim=0).mean(),
-        }
-    return losses, metric
+
+
+@torch.no_grad()
+def metric_diagnostics(
+    batch: dict[str, torch.Tensor],
+    encoder: Encoder,
+    transition_model: TransitionModel,
+    projection: nn.Module,
+    actor: Actor,
+    gamma: float,
+    perm: torch.Tensor,
+) -> dict[str, torch.Tensor]:
+    """The metric's batch means on the pairs of representation_losses (same arguments): learned
+    distance, target, policy distance and the embedding's spread (diagnostics)."""
+    h = encoder(batch["obs"])
+    target, policy_dist = policy_target(h, transition_model, projection, actor, gamma, perm)
+    z = projection(h)
+    return {
+        "learned_distance": latent_distance(z, z[perm]).mean(),
+        "target": target.mean(),
+        "policy_distance": policy_dist.mean(),
+        "embedding_std": z.std(dim=0).mean(),
+    }
 
 
 def encoder_grad_norms(
@@ -611,8 +639,8 @@ if __name__ == "__main__":
     encoder_optimizer = optim.Adam(
         [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr, fused=True
     )
-    decoder_optimizer = optim.Adam(transition_model.parameters(), lr=args.decoder_lr, fused=True)
-    optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, decoder_optimizer]
+    model_optimizer = optim.Adam(transition_model.parameters(), lr=args.model_lr, fused=True)
+    optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, model_optimizer]
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
     start_time, eval_time = time.time(), 0.0
@@ -704,21 +732,24 @@ if __name__ == "__main__":
 
                 # DeePS: representation step, 0.5 * DeePS loss + forward model.
                 perm = torch.randperm(args.batch_size, device=device)
-                repr_losses, metric = representation_losses(
+                repr_losses = representation_losses(
                     data, encoder, transition_model, projection, actor, args.gamma, perm
                 )
                 repr_terms = {
                     "deeps_loss": args.deeps_coef * repr_losses["deeps_loss"],
-                    "transition_loss": repr_losses["transition_loss"],
+                    "transition_loss": args.transition_coef * repr_losses["transition_loss"],
                 }
                 repr_loss = sum(repr_terms.values())
                 if log_now:
                     grad_norms.update(encoder_grad_norms(repr_terms, encoder))
+                    metric = metric_diagnostics(
+                        data, encoder, transition_model, projection, actor, args.gamma, perm
+                    )
                 encoder_optimizer.zero_grad()
-                decoder_optimizer.zero_grad()
+                model_optimizer.zero_grad()
                 repr_loss.backward()
                 encoder_optimizer.step()
-                decoder_optimizer.step()
+                model_optimizer.step()
 
                 if num_updates % args.policy_frequency == 0:
                     actor_loss, alpha_loss = actor_and_alpha_losses(

@@ -86,17 +86,17 @@ class Args:
     """value loss coefficient"""
     max_grad_norm: float = 0.5
     """gradient clipping norm of the PPO update"""
-    hidden_dim: int = 64
+    feature_dim: int = 64
     """width of the two tanh layers of the encoder phi"""
     train_return_window: int = 100
     """charts/train_return is the mean return of this many last training episodes"""
     eval_frequency: int = 50_000
     """evaluate on the test layouts every this many steps (and at the end)"""
-    eval_episodes_per_layout: int = 10
+    eval_episodes: int = 10
     """test episodes per test layout, all run as one batched vector env"""
     unseen_eval_frequency: int = 500_000
     """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
-    unseen_episodes_per_layout: int = 10
+    unseen_eval_episodes: int = 10
     """sampled-action episodes per unseen layout (one more takes the most likely action)"""
 
 
@@ -108,12 +108,12 @@ POSITIVE_ARGS = (
     "num_steps",
     "num_minibatches",
     "update_epochs",
-    "hidden_dim",
+    "feature_dim",
     "train_return_window",
     "eval_frequency",
-    "eval_episodes_per_layout",
+    "eval_episodes",
     "unseen_eval_frequency",
-    "unseen_episodes_per_layout",
+    "unseen_eval_episodes",
 )
 
 
@@ -167,16 +167,16 @@ def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias_const: float = 
 class Agent(nn.Module):
     """Encoder phi: 147 -> 64 -> 64 tanh, shared by the policy head (7) and the value head (1)."""
 
-    def __init__(self, obs_dim: int, num_actions: int, hidden_dim: int = 64):
+    def __init__(self, obs_dim: int, num_actions: int, feature_dim: int = 64):
         super().__init__()
         self.encoder = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden_dim)),
+            layer_init(nn.Linear(obs_dim, feature_dim)),
             nn.Tanh(),
-            layer_init(nn.Linear(hidden_dim, hidden_dim)),
+            layer_init(nn.Linear(feature_dim, feature_dim)),
             nn.Tanh(),
         )
-        self.actor = layer_init(nn.Linear(hidden_dim, num_actions), std=0.01)
-        self.critic = layer_init(nn.Linear(hidden_dim, 1), std=1.0)
+        self.actor = layer_init(nn.Linear(feature_dim, num_actions), std=0.01)
+        self.critic = layer_init(nn.Linear(feature_dim, 1), std=1.0)
 
     def get_value(self, x: torch.Tensor) -> torch.Tensor:
         return self.critic(self.encoder(x))
@@ -382,19 +382,17 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
-    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes_per_layout)]
+    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
     eval_envs = make_vector_env(test_layouts)
     # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
     unseen = envs.ALL_UNSEEN_LAYOUTS
-    unseen_envs = make_vector_env(
-        [(k,) for k in unseen for _ in range(args.unseen_episodes_per_layout)]
-    )
+    unseen_envs = make_vector_env([(k,) for k in unseen for _ in range(args.unseen_eval_episodes)])
     greedy_envs = make_vector_env([(k,) for k in unseen])
     train_envs.action_space.seed(args.seed)
     obs_dim = train_envs.single_observation_space.shape[0]
     num_actions = train_envs.single_action_space.n
 
-    agent = Agent(obs_dim, num_actions, args.hidden_dim).to(device)
+    agent = Agent(obs_dim, num_actions, args.feature_dim).to(device)
     params = list(agent.parameters())
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
     optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
@@ -419,6 +417,7 @@ if __name__ == "__main__":
     next_obs, _ = train_envs.reset(seed=args.seed)
 
     for iteration in range(1, num_iterations + 1):
+        # ALGO LOGIC: rollout (num_steps steps of each env)
         # The rollout's policy in numpy, sampling from torch's generator one uniform per env and
         # step, in the order Agent.get_action_and_value draws them.
         policy = RolloutPolicy(agent)

@@ -40,11 +40,11 @@ BASE_ARGS = [
     str(NUM_STEPS),
     "--eval-frequency",
     str(EVAL_FREQUENCY),
-    "--eval-episodes-per-layout",
+    "--eval-episodes",
     "1",
     "--unseen-eval-frequency",
     str(UNSEEN_EVAL_FREQUENCY),
-    "--unseen-episodes-per-layout",
+    "--unseen-eval-episodes",
     "2",
     "--no-progress-bar",
 ]
@@ -204,7 +204,7 @@ def test_tensorboard_scalars(crossing_runs, config):
 @pytest.mark.parametrize("config", CONFIGS)
 def test_train_and_eval_env_layouts(crossing_runs, config):
     """The run's own vector envs: one training env drawing the 10 train layouts, and one eval
-    env per test episode, each showing only its test layout (eval_episodes_per_layout = 1)."""
+    env per test episode, each showing only its test layout (eval_episodes = 1)."""
     namespace = crossing_runs(config).namespace
     assert [env.env.layouts for env in namespace["train_envs"].envs] == [envs.TRAIN_LAYOUTS]
     assert namespace["train_envs"].envs[0].env.layout in envs.TRAIN_LAYOUTS

@@ -180,7 +180,7 @@ def test_agent_architecture_and_init(module):
 )
 def test_sampled_actions_follow_softmax(module, bias):
     torch.manual_seed(0)
-    agent = module.Agent(obs_dim=5, num_actions=4, hidden_dim=8)
+    agent = module.Agent(obs_dim=5, num_actions=4, feature_dim=8)
     with torch.no_grad():
         agent.actor.weight.zero_()
         agent.actor.bias.copy_(torch.tensor(bias))
@@ -200,7 +200,7 @@ def test_sampled_actions_follow_softmax(module, bias):
 @by_name(PPO_MODULES)
 def test_log_prob_entropy_value_match_categorical(module):
     torch.manual_seed(1)
-    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, hidden_dim=16)
+    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, feature_dim=16)
     with torch.no_grad():
         agent.actor.weight.mul_(300.0)  # a peaked policy, not the near-uniform init
     x, given = torch.randn(32, 6), torch.randint(0, NUM_ACTIONS, (32,))
@@ -552,7 +552,7 @@ def test_insert_time_into_a_full_buffer(module):
 @by_name(RANKING_MODULES)
 def test_imitation_loss_is_cross_entropy(module):
     torch.manual_seed(2)
-    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, hidden_dim=16)
+    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, feature_dim=16)
     obs, actions = torch.randn(10, 6), torch.randint(0, NUM_ACTIONS, (10,))
     loss = module.imitation_loss(agent, obs, actions)
     log_pi = torch.log_softmax(agent.actor(agent.encoder(obs)), dim=-1)
@@ -613,40 +613,48 @@ def huber(x: torch.Tensor) -> torch.Tensor:
 
 
 def model_batch(module, seed: int, batch: int = 8, feature_dim: int = 16):
-    """A forward model and a minibatch (h with gradient, next_h, actions, a permutation)."""
+    """An agent, a forward model, a minibatch (h a leaf with gradient in place of the PPO
+    loss's phi(obs), actions, next observations) and a permutation."""
     torch.manual_seed(seed)
+    agent = module.Agent(obs_dim=6, num_actions=NUM_ACTIONS, feature_dim=feature_dim)
     model = module.TransitionModel(feature_dim, NUM_ACTIONS, 32)
-    h = torch.randn(batch, feature_dim, requires_grad=True)
-    next_h, actions = torch.randn(batch, feature_dim), torch.randint(0, NUM_ACTIONS, (batch,))
-    return model, h, next_h, actions, torch.randperm(batch)
+    mb = {
+        "h": torch.randn(batch, feature_dim, requires_grad=True),
+        "actions": torch.randint(0, NUM_ACTIONS, (batch,)),
+        "next_obs": torch.randn(batch, 6),
+    }
+    return agent, model, mb, torch.randperm(batch)
 
 
-def check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions) -> torch.Tensor:
-    """The losses are the expected scalars; transition_loss is 0.5 mean (T(h, a) - next_h)^2."""
+def check_scalars_and_transition_loss(losses, keys, agent, model, mb) -> torch.Tensor:
+    """The losses are the expected scalars; transition_loss is 0.5 mean (T(h, a) - phi(s'))^2."""
     assert set(losses) == keys
     assert all(v.shape == () and torch.isfinite(v) for v in losses.values())
-    pred = model(h, actions)
+    with torch.no_grad():
+        next_h = agent.encoder(mb["next_obs"])
+    pred = model(mb["h"], mb["actions"])
     torch.testing.assert_close(losses["transition_loss"], 0.5 * ((pred - next_h) ** 2).mean())
     return pred
 
 
-def test_dbc_representation_losses():
-    model, h, next_h, actions, perm = model_batch(dbc_ppo_crossing, seed=4)
-    decoder, rewards = dbc_ppo_crossing.RewardDecoder(16, 32), torch.rand(8)
-    losses, metric = dbc_ppo_crossing.representation_losses(
-        h, next_h, actions, rewards, model, decoder, 0.99, perm
-    )
+def test_dbc_representation_losses_and_metric_diagnostics():
+    agent, model, mb, perm = model_batch(dbc_ppo_crossing, seed=4)
+    decoder, mb["rewards"] = dbc_ppo_crossing.RewardDecoder(16, 32), torch.rand(8, 1)
+    args = (mb, agent, model, decoder, 0.99, perm)
+    losses = dbc_ppo_crossing.representation_losses(*args)
+    metric = dbc_ppo_crossing.metric_diagnostics(*args)
     keys = {"bisim_loss", "transition_loss", "reward_loss"}
-    pred = check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
-    torch.testing.assert_close(losses["reward_loss"], ((decoder(pred)[:, 0] - rewards) ** 2).mean())
+    pred = check_scalars_and_transition_loss(losses, keys, agent, model, mb)
+    h, r = mb["h"], mb["rewards"][:, 0]
+    torch.testing.assert_close(losses["reward_loss"], ((decoder(pred)[:, 0] - r) ** 2).mean())
     with torch.no_grad():
-        r = rewards[:, None]
-        target = huber(r - r[perm]) + 0.99 * huber(pred - pred[perm])
+        target = huber(r - r[perm])[:, None] + 0.99 * huber(pred - pred[perm])
         learned = huber(h - h[perm])
     torch.testing.assert_close(losses["bisim_loss"], ((learned - target) ** 2).mean())
+    assert not any(v.requires_grad for v in metric.values())
     torch.testing.assert_close(metric["learned_distance"], learned.mean())
     torch.testing.assert_close(metric["target"], target.mean())
-    torch.testing.assert_close(metric["reward_distance"], (rewards - rewards[perm]).abs().mean())
+    torch.testing.assert_close(metric["reward_distance"], (r - r[perm]).abs().mean())
     torch.testing.assert_close(metric["embedding_std"], h.detach().std(0).mean())
     # The bisimulation loss trains the encoder's output, not the forward model.
     losses["bisim_loss"].backward()
@@ -658,12 +666,12 @@ def test_dbc_representation_losses():
 # DeePS (SPEC 9)
 # ---------------------------------------------------------------------------------------------
 
-TV = deeps_ppo_crossing.total_variation
+TV = deeps_ppo_crossing.policy_distance
 LATENT_DISTANCE = deeps_ppo_crossing.latent_distance
 EXPECTED_NEXT_DISTANCE = deeps_ppo_crossing.expected_next_distance
 
 
-def test_total_variation():
+def test_policy_distance_is_total_variation():
     p = torch.tensor([[0.2, 0.3, 0.5], [1.0, 0.0, 0.0]])
     q = torch.tensor([[0.5, 0.3, 0.2], [0.0, 0.0, 1.0]])
     torch.testing.assert_close(TV(p, q), torch.tensor([0.3, 1.0]))  # hand: 0.5 (0.3 + 0 + 0.3)
@@ -757,20 +765,22 @@ def test_deeps_loss_hand_value_and_stopped_target():
 
 
 @pytest.mark.parametrize("aggregating", [False, True])
-def test_deeps_representation_losses(aggregating):
-    model, h, next_h, actions, perm = model_batch(deeps_ppo_crossing, seed=7)
+def test_deeps_representation_losses_and_metric_diagnostics(aggregating):
+    agent, model, mb, perm = model_batch(deeps_ppo_crossing, seed=7)
     projection = deeps_ppo_crossing.Projection(16, 8)
-    probs = torch.softmax(torch.randn(8, NUM_ACTIONS), dim=-1)
-    losses, metric = deeps_ppo_crossing.representation_losses(
-        h, next_h, actions, probs, model, projection, 0.99, perm, aggregating
-    )
+    args = (mb, agent, model, projection, 0.99, perm, aggregating)
+    losses = deeps_ppo_crossing.representation_losses(*args)
+    metric = deeps_ppo_crossing.metric_diagnostics(*args)
     keys = {"transition_loss"} | ({"deeps_loss"} if aggregating else set())
-    check_scalars_and_transition_loss(losses, keys, model, h, next_h, actions)
-    tv = 0.5 * (probs - probs[perm]).abs().sum(1)
-    torch.testing.assert_close(metric["policy_distance"], tv.mean())
+    check_scalars_and_transition_loss(losses, keys, agent, model, mb)
+    h = mb["h"]
+    assert not any(v.requires_grad for v in metric.values())
     with torch.no_grad():
+        probs = torch.softmax(agent.actor(h), dim=-1)  # the policy at h
+        tv = 0.5 * (probs - probs[perm]).abs().sum(1)
         z = projection(h)
         learned = (z - z[perm]).abs().mean(1)
+    torch.testing.assert_close(metric["policy_distance"], tv.mean())
     torch.testing.assert_close(metric["learned_distance"], learned.mean())
     torch.testing.assert_close(metric["embedding_std"], z.std(0).mean())
     assert ("target" in metric) == aggregating
@@ -788,8 +798,8 @@ def test_deeps_representation_losses(aggregating):
             target = 0.01 * tv + 0.99 * w
         torch.testing.assert_close(metric["target"], target.mean())
         torch.testing.assert_close(losses["deeps_loss"], ((learned - target) ** 2).mean())
-        # The DeePS loss trains encoder output and projection, not the forward model.
+        # The DeePS loss trains encoder output and projection, not the forward model or policy.
         losses["deeps_loss"].backward()
         assert h.grad.abs().sum() > 0
         assert projection.net[0].weight.grad.abs().sum() > 0
-        assert all(p.grad is None for p in model.parameters())
+        assert all(p.grad is None for p in (*model.parameters(), *agent.parameters()))

@@ -167,12 +167,11 @@ def test_intrinsic_reward_small_errors_are_not_clipped(module):
 # ---------------------------------------------------------------------------------------------
 
 
-def test_representation_losses_values_and_shapes(nets):
+def test_representation_losses_and_metric_diagnostics(nets):
     encoder, transition_model, reward_decoder = nets
     data, perm = make_batch(8), torch.randperm(8)
-    losses, metric = dbc_sac.representation_losses(
-        data, encoder, transition_model, reward_decoder, 0.99, perm
-    )
+    losses = dbc_sac.representation_losses(data, *nets, 0.99, perm)
+    metric = dbc_sac.metric_diagnostics(data, *nets, 0.99, perm)
     assert set(losses) == {"bisim_loss", "transition_loss", "reward_loss"}
     assert all(v.shape == () for v in losses.values())
     with torch.no_grad():
@@ -186,8 +185,9 @@ def test_representation_losses_values_and_shapes(nets):
     torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
     torch.testing.assert_close(losses["reward_loss"].detach(), reward_ref)
     torch.testing.assert_close(losses["bisim_loss"].detach(), bisim_ref)
-    # The diagnostics, each from its definition.
+    # The diagnostics, each from its definition, with no gradient.
     assert set(metric) == {"learned_distance", "target", "reward_distance", "embedding_std"}
+    assert not any(v.requires_grad for v in metric.values())
     torch.testing.assert_close(metric["learned_distance"], huber(h_ref - h_ref[perm]).mean())
     torch.testing.assert_close(metric["target"], target_ref.mean())
     torch.testing.assert_close(metric["reward_distance"], (r - r[perm]).abs().mean())
@@ -197,7 +197,7 @@ def test_representation_losses_values_and_shapes(nets):
 
 def test_bisimulation_loss_trains_only_the_encoder(nets):
     encoder, transition_model, reward_decoder = nets
-    losses, _ = dbc_sac.representation_losses(
+    losses = dbc_sac.representation_losses(
         make_batch(8), encoder, transition_model, reward_decoder, 0.99, torch.randperm(8)
     )
     losses["bisim_loss"].backward()
@@ -210,7 +210,7 @@ def test_transition_loss_stops_the_gradient_of_the_next_latent(nets):
     gradient is the one through T's input phi(s) alone."""
     encoder, transition_model, reward_decoder = nets
     data = make_batch(8)
-    losses, _ = dbc_sac.representation_losses(
+    losses = dbc_sac.representation_losses(
         data, encoder, transition_model, reward_decoder, 0.99, torch.randperm(8)
     )
     losses["transition_loss"].backward()

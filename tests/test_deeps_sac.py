@@ -109,19 +109,19 @@ def test_projection_is_bounded_and_does_not_saturate():
 
 
 def deeps_value(data, nets, perm) -> torch.Tensor:
-    losses, _ = deeps_sac.representation_losses(data, *nets, 0.99, perm)
-    return losses["deeps_loss"].detach()
+    return deeps_sac.representation_losses(data, *nets, 0.99, perm)["deeps_loss"].detach()
 
 
 def _base_metric(data, nets, perm) -> torch.Tensor:
-    _, metric = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    metric = deeps_sac.metric_diagnostics(data, *nets, 0.99, perm)
     return torch.stack([metric["policy_distance"], metric["target"]])
 
 
-def test_representation_losses_values_and_shapes(nets):
+def test_representation_losses_and_metric_diagnostics(nets):
     encoder, transition_model, projection, actor = nets
     data, perm = make_batch(8), torch.randperm(8)
-    losses, metric = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    losses = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    metric = deeps_sac.metric_diagnostics(data, *nets, 0.99, perm)
     assert set(losses) == {"deeps_loss", "transition_loss"}
     assert all(v.shape == () for v in losses.values())
     with torch.no_grad():
@@ -137,8 +137,9 @@ def test_representation_losses_values_and_shapes(nets):
         transition_ref = 0.5 * (pred - encoder(data["next_obs"])).pow(2).mean()
     torch.testing.assert_close(losses["deeps_loss"].detach(), deeps_ref)
     torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
-    # The diagnostics, each from its definition.
+    # The diagnostics, each from its definition, with no gradient.
     assert set(metric) == {"learned_distance", "target", "policy_distance", "embedding_std"}
+    assert not any(v.requires_grad for v in metric.values())
     torch.testing.assert_close(metric["learned_distance"], learned_ref.mean())
     torch.testing.assert_close(metric["target"], target_ref.mean())
     torch.testing.assert_close(metric["policy_distance"], dist.mean())
@@ -149,8 +150,8 @@ def test_representation_losses_values_and_shapes(nets):
 def test_deeps_loss_uses_the_policy_not_the_buffer_actions(nets):
     data, perm = make_batch(8), torch.randperm(8)
     other_actions = {**data, "actions": -data["actions"]}
-    base, _ = deeps_sac.representation_losses(data, *nets, 0.99, perm)
-    changed, _ = deeps_sac.representation_losses(other_actions, *nets, 0.99, perm)
+    base = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    changed = deeps_sac.representation_losses(other_actions, *nets, 0.99, perm)
     assert torch.equal(base["deeps_loss"], changed["deeps_loss"])
     assert torch.equal(_base_metric(data, nets, perm), _base_metric(other_actions, nets, perm))
     assert not torch.equal(base["transition_loss"], changed["transition_loss"])
@@ -167,7 +168,7 @@ def test_representation_gradients(nets):
     """The DeePS loss trains the encoder and psi only; the model loss trains T (and phi through
     T's input), never psi or the actor."""
     encoder, transition_model, projection, actor = nets
-    losses, _ = deeps_sac.representation_losses(make_batch(8), *nets, 0.99, torch.randperm(8))
+    losses = deeps_sac.representation_losses(make_batch(8), *nets, 0.99, torch.randperm(8))
     losses["deeps_loss"].backward(retain_graph=True)
     assert grads_are_nonzero(encoder) and grads_are_nonzero(projection)
     assert grads_are_none(actor) and grads_are_none(transition_model)
@@ -185,7 +186,7 @@ def test_representation_losses_without_projection(nets, max_norm):
     data, perm = make_batch(8), torch.randperm(8)
     data["obs"] = 10 * data["obs"]  # far enough out for the ball to bind under normalize
     identity_nets = (encoder, model, torch.nn.Identity(), actor)
-    losses, _ = deeps_sac.representation_losses(data, *identity_nets, 0.99, perm)
+    losses = deeps_sac.representation_losses(data, *identity_nets, 0.99, perm)
     with torch.no_grad():
         h = encoder(data["obs"])
         mean, _ = actor(h)

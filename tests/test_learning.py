@@ -37,7 +37,7 @@ def test_ppo_learns_an_empty_grid(tmp_path, monkeypatch):
     )
     argv = [
         *("--total-timesteps", "16384", "--eval-frequency", "16384"),
-        *("--eval-episodes-per-layout", "5", "--no-progress-bar", "--run-dir", str(tmp_path)),
+        *("--eval-episodes", "5", "--no-progress-bar", "--run-dir", str(tmp_path)),
     ]
     metrics = run_in_process("ppo_crossing.py", argv)["summary"]["metrics"]
     assert metrics["final_train_return"] > 0.6, metrics

@@ -189,9 +189,9 @@ METHODS = {
 
 def method_networks(module, script: str, args) -> dict:
     built = {
-        "transition_model": lambda: module.TransitionModel(args.hidden_dim, NUM_ACTIONS, 8),
-        "reward_decoder": lambda: module.RewardDecoder(args.hidden_dim, 8),
-        "projection": lambda: module.Projection(args.hidden_dim, args.projection_dim),
+        "transition_model": lambda: module.TransitionModel(args.feature_dim, NUM_ACTIONS, 8),
+        "reward_decoder": lambda: module.RewardDecoder(args.feature_dim, 8),
+        "projection": lambda: module.Projection(args.feature_dim, args.projection_dim),
     }
     return {name: built[name]() for name in METHODS[script][0]} if script in METHODS else {}
 
@@ -205,7 +205,7 @@ def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
     from the buffer with its own generator, unclipped."""
     args = ns["args"]
     torch.manual_seed(args.seed)
-    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.hidden_dim)
+    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.feature_dim)
     nets = method_networks(module, script, args)
     # The rollout's numpy storage, one env: (T, ...) tensors.
     obs, actions = torch.as_tensor(ns["obs"][:, 0]), torch.as_tensor(ns["actions"][:, 0])
@@ -289,7 +289,7 @@ def test_one_iteration_of_the_loop_matches_the_update(config, tmp_path, monkeypa
     argv = [
         *("--total-timesteps", "64", "--num-steps", "64", "--num-minibatches", "2"),
         *("--update-epochs", "2", "--learning-rate", "0.01", "--max-grad-norm", "0.1"),
-        *("--eval-frequency", "64", "--eval-episodes-per-layout", "1", "--no-progress-bar"),
+        *("--eval-frequency", "64", "--eval-episodes", "1", "--no-progress-bar"),
         *("--run-dir", str(tmp_path), "--run-name", "r", *extra),
     ]
     if script in (RAPID, DEEPS):

@@ -187,8 +187,9 @@ def test_soft_update_is_polyak_averaging(script):
 # ---------------------------------------------------------------------------------------------
 
 TINY = {"batch": 6, "features": 8, "hidden": 8, "steps": 3, "model": 8, "projection": 4}
-LRS = {"q": 1e-2, "policy": 2e-2, "alpha": 3e-2, "encoder": 4e-2, "decoder": 5e-2}
+LRS = {"q": 1e-2, "policy": 2e-2, "alpha": 3e-2, "encoder": 4e-2, "model": 5e-2}
 REPR_COEF = 0.7  # --bisim-coef / --deeps-coef, not the default, so a dropped weight shows
+TRANSITION_COEF = 0.6  # --transition-coef, likewise
 LOOP_ARGS = [
     *("--total-timesteps", "3", "--learning-starts", "3", "--batch-size", "6"),
     *("--feature-dim", "8", "--hidden-dim", "8", "--eval-episodes", "1", "--log-frequency", "1"),
@@ -209,7 +210,8 @@ METHOD_ARGS = {
     ],
 }
 for extra in (METHOD_ARGS[DBC], METHOD_ARGS[DEEPS]):
-    extra += ["--encoder-lr", "4e-2", "--decoder-lr", "5e-2"]
+    extra += ["--encoder-lr", "4e-2", "--model-lr", "5e-2"]
+    extra += ["--transition-coef", str(TRANSITION_COEF)]
 
 
 def huber(x: torch.Tensor) -> torch.Tensor:
@@ -217,7 +219,8 @@ def huber(x: torch.Tensor) -> torch.Tensor:
 
 
 def dbc_loss(nets, data, gamma: float, perm) -> torch.Tensor:
-    """SPEC 4: 0.5 bisim + model + reward, the bisimulation target without gradient."""
+    """SPEC 4: 0.5 bisim + model + reward (here 0.7 bisim + 0.6 model + reward), the
+    bisimulation target without gradient."""
     h = nets["encoder"](data["obs"])
     with torch.no_grad():
         next_h = nets["encoder"](data["next_obs"])
@@ -227,11 +230,11 @@ def dbc_loss(nets, data, gamma: float, perm) -> torch.Tensor:
     bisim = ((huber(h - h[perm]) - target) ** 2).mean()
     model = 0.5 * ((pred - next_h) ** 2).mean()
     reward = ((nets["reward_decoder"](pred) - r) ** 2).mean()
-    return REPR_COEF * bisim + model + reward
+    return REPR_COEF * bisim + TRANSITION_COEF * model + reward
 
 
 def deeps_loss(nets, data, gamma: float, perm) -> torch.Tensor:
-    """SPEC 5: 0.5 DeePS + model; target (1 - gamma) D + gamma d(psi(h'_i), psi(h'_j)) with
+    """SPEC 5: 0.5 DeePS + model (here 0.7 and 0.6); target (1 - gamma) D + gamma d(psi(h'_i), psi(h'_j)) with
     h' = T(h, tanh mu(h)), D the mean |tanh mu_i - tanh mu_j|, all without gradient."""
     h, psi, model = nets["encoder"](data["obs"]), nets["projection"], nets["transition_model"]
     with torch.no_grad():
@@ -242,7 +245,8 @@ def deeps_loss(nets, data, gamma: float, perm) -> torch.Tensor:
         target = (1 - gamma) * policy_dist + gamma * (next_z - next_z[perm]).abs().mean(1)
     z = psi(h)
     metric = (((z - z[perm]).abs().mean(1) - target) ** 2).mean()
-    return REPR_COEF * metric + 0.5 * ((model(h, data["actions"]) - next_h) ** 2).mean()
+    model_loss = 0.5 * ((model(h, data["actions"]) - next_h) ** 2).mean()
+    return REPR_COEF * metric + TRANSITION_COEF * model_loss
 
 
 # Per method: the networks built after the SAC ones (in the script's order), the parameters of
@@ -299,7 +303,7 @@ def replay_updates(module, script: str, ns) -> dict:
         _, encoder_side, model_side, representation_loss = METHODS[script]
         repr_opts = (
             torch.optim.Adam(parameters(nets, *encoder_side), lr=LRS["encoder"]),
-            torch.optim.Adam(parameters(nets, *model_side), lr=LRS["decoder"]),
+            torch.optim.Adam(parameters(nets, *model_side), lr=LRS["model"]),
         )
     rng = np.random.default_rng(args.seed)
     for n in range(1, TINY["steps"] + 1):
@@ -383,7 +387,7 @@ def thousand_steps(tmp_path_factory):
             ]
             if script in METHODS:
                 argv += ["--transition-hidden-dim", "4", "--encoder-lr", "4e-3"]
-                argv += ["--decoder-lr", "5e-3"]
+                argv += ["--model-lr", "5e-3"]
             with pytest.MonkeyPatch.context() as patch:
                 patch.setattr(envs, "make_cartpole", short_cartpole)
                 runs[script] = run_in_process(script, argv)
@@ -406,7 +410,7 @@ def test_optimizers_frequencies_and_learning_rate_decay(script, thousand_steps):
     if script in METHODS:
         _, encoder_side, model_side, _ = METHODS[script]
         owned["encoder_optimizer"] = (parameters(ns, *encoder_side), 1000, 4e-3)
-        owned["decoder_optimizer"] = (parameters(ns, *model_side), 1000, 5e-3)
+        owned["model_optimizer"] = (parameters(ns, *model_side), 1000, 5e-3)
     assert len(ns["optimizers"]) == len(owned)
     for name, (params, steps, lr) in owned.items():
         optimizer = ns[name]

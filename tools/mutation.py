@@ -64,7 +64,7 @@ TESTS = {
             ("dbc_ppo_crossing.py", "dbc or bisimulation or reward_decoder"),
             (
                 "deeps_ppo_crossing.py",
-                "deeps or total_variation or latent_distance or next_distance or projection"
+                "deeps or policy_distance or latent_distance or next_distance or projection"
                 " or next_latents",
             ),
         )
@@ -349,8 +349,8 @@ RAPID_RULES = [
 MODEL_RULES = [
     (
         "model-target-with-gradient",
-        '    with torch.no_grad():\n        next_h = encoder(data["next_obs"])',
-        '    if True:\n        next_h = encoder(data["next_obs"])',
+        '    with torch.no_grad():\n        next_h = encoder(batch["next_obs"])',
+        '    if True:\n        next_h = encoder(batch["next_obs"])',
     ),
     (
         "model-loss-half",
@@ -359,8 +359,13 @@ MODEL_RULES = [
     ),
     (
         "model-loss-stops-encoder",
-        'pred_next_h = transition_model(h, data["actions"])',
-        'pred_next_h = transition_model(h.detach(), data["actions"])',
+        'pred_next_h = transition_model(h, batch["actions"])',
+        'pred_next_h = transition_model(h.detach(), batch["actions"])',
+    ),
+    (
+        "transition-coef-dropped",
+        'args.transition_coef * repr_losses["transition_loss"]',
+        'repr_losses["transition_loss"]',
     ),
     ("encoder-not-stepped", "encoder_optimizer.step()", "pass"),
     (
@@ -468,7 +473,7 @@ DEEPS_RULES = [
     (
         "next-state-buffer-action",
         "projection(transition_model(h, torch.tanh(mean)))",
-        'projection(transition_model(h, data["actions"]))',
+        'projection(transition_model(h, batch["actions"]))',
     ),
     (
         "next-state-unsquashed-action",
@@ -486,7 +491,11 @@ DEEPS_RULES = [
         "- target.detach()).pow(2).mean()",
         "- target).pow(2).mean()",
     ),
-    ("metric-stops-encoder", "z = projection(h)", "z = projection(h.detach())"),
+    (
+        "metric-stops-encoder",
+        "deeps_loss(projection(h), target, perm)",
+        "deeps_loss(projection(h.detach()), target, perm)",
+    ),
     (
         "deeps-coef-dropped",
         'args.deeps_coef * repr_losses["deeps_loss"]',
@@ -505,8 +514,8 @@ DEEPS_RULES = [
 CROSSING_MODEL_RULES = [
     (
         "model-target-with-gradient",
-        "with torch.no_grad():\n                    next_h = agent.encoder(b_next_obs",
-        "if True:\n                    next_h = agent.encoder(b_next_obs",
+        '    with torch.no_grad():\n        next_h = agent.encoder(batch["next_obs"])',
+        '    if True:\n        next_h = agent.encoder(batch["next_obs"])',
     ),
     (
         "model-loss-half",
@@ -515,8 +524,8 @@ CROSSING_MODEL_RULES = [
     ),
     (
         "model-loss-stops-encoder",
-        "pred_next_h = transition_model(h, actions)",
-        "pred_next_h = transition_model(h.detach(), actions)",
+        'pred_next_h = transition_model(h, batch["actions"])',
+        'pred_next_h = transition_model(h.detach(), batch["actions"])',
     ),
     (
         "transition-coef-dropped",
@@ -541,7 +550,11 @@ DBC_PPO_RULES = [
         'args.reward_coef * repr_losses["reward_loss"]',
         'repr_losses["reward_loss"]',
     ),
-    ("bisim-reads-bootstrapped-rewards", "b_env_rewards[mb_inds],", "b_returns[mb_inds],"),
+    (
+        "bisim-reads-bootstrapped-rewards",
+        '"rewards": b_env_rewards[mb_inds],',
+        '"rewards": b_returns[mb_inds, None],',
+    ),
     (
         "optimizer-without-reward-decoder",
         "params = [*agent.parameters(), *transition_model.parameters(), *reward_decoder.parameters()]",
@@ -566,8 +579,8 @@ DEEPS_PPO_RULES = [
     ),
     (
         "tv-unpaired",
-        "policy_dist = total_variation(probs, probs[perm])",
-        "policy_dist = total_variation(probs, probs)",
+        "policy_dist = policy_distance(probs, probs[perm])",
+        "policy_dist = policy_distance(probs, probs)",
     ),
     (
         "w-unpaired",
@@ -593,14 +606,14 @@ DEEPS_PPO_RULES = [
     ),
     (
         "deeps-target-with-gradient",
-        "        with torch.no_grad():\n            target = deeps_target(",
-        "        if True:\n            target = deeps_target(",
+        "        with torch.no_grad():\n            probs = torch.softmax(",
+        "        if True:\n            probs = torch.softmax(",
         "deeps_loss also detaches the target",
     ),
     (
         "metric-stops-encoder",
-        "    if aggregating:\n        z = projection(h)",
-        "    if aggregating:\n        z = projection(h.detach())",
+        "deeps_loss(projection(h), target, perm)",
+        "deeps_loss(projection(h.detach()), target, perm)",
     ),
     (
         "deeps-coef-dropped",

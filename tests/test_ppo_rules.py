@@ -24,7 +24,7 @@ import rapid_ppo
 torch.set_num_threads(1)
 
 MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
-OBS, HIDDEN, BATCH = 6, 16, 64
+OBS, FEATURES, BATCH = 6, 16, 64
 
 
 def by_script(scripts=MODULES):
@@ -55,7 +55,7 @@ def minibatch(module, seed: int = 0):
     """An agent with a peaked policy and a minibatch whose old log-probabilities and values
     put rows on both sides of both clips, for both signs of the advantage."""
     torch.manual_seed(seed)
-    agent = module.Agent(OBS, NUM_ACTIONS, HIDDEN)
+    agent = module.Agent(OBS, NUM_ACTIONS, FEATURES)
     with torch.no_grad():
         agent.actor.weight.mul_(100.0)
     obs, actions = torch.randn(BATCH, OBS), torch.randint(0, NUM_ACTIONS, (BATCH,))

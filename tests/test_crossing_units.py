@@ -479,7 +479,7 @@ def test_buffer_keeps_the_best_rows_within_capacity(module):
 @by_name(RANKING_MODULES)
 def test_sample_draws_retained_rows_with_their_actions(module):
     """Each observation code k is stored with action k % 7; episodes of low return are cut,
-    their storage slots reused, and samples only ever show retained (obs, action) rows."""
+    and samples only ever show retained (obs, action) rows."""
     buf = module.RankingBuffer(capacity=30, obs_dim=4, coefs=COEFS, seed=3)
     rng = np.random.default_rng(1)
     for ep in range(12):

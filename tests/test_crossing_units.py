@@ -523,7 +523,7 @@ def test_observation_ids_are_stable_and_distinct(module):
 @by_name(RANKING_MODULES)
 def test_insert_time_into_a_full_buffer(module):
     """One insert (a 324-step episode) into a full 10,000-row buffer of real crossing
-    observations stays vectorized (SPEC 7): its median time (about 0.7 ms here) is below 5 ms,
+    observations stays vectorized (SPEC 7): its median time (about 0.4 ms here) is below 5 ms,
     what a bare Python loop over the 10,000 rows' counts already costs on the same machine."""
     obs = crossing_observations(3000, seed=4)
     rng = np.random.default_rng(5)

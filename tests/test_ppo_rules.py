@@ -24,7 +24,7 @@ import rapid_ppo
 torch.set_num_threads(1)
 
 MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
-OBS, HIDDEN, BATCH = 6, 16, 64
+OBS, FEATURES, BATCH = 6, 16, 64
 
 
 def by_script(scripts=MODULES):
@@ -55,7 +55,7 @@ def minibatch(module, seed: int = 0):
     """An agent with a peaked policy and a minibatch whose old log-probabilities and values
     put rows on both sides of both clips, for both signs of the advantage."""
     torch.manual_seed(seed)
-    agent = module.Agent(OBS, NUM_ACTIONS, HIDDEN)
+    agent = module.Agent(OBS, NUM_ACTIONS, FEATURES)
     with torch.no_grad():
         agent.actor.weight.mul_(100.0)
     obs, actions = torch.randn(BATCH, OBS), torch.randint(0, NUM_ACTIONS, (BATCH,))
@@ -189,9 +189,9 @@ METHODS = {
 
 def method_networks(module, script: str, args) -> dict:
     built = {
-        "transition_model": lambda: module.TransitionModel(args.hidden_dim, NUM_ACTIONS, 8),
-        "reward_decoder": lambda: module.RewardDecoder(args.hidden_dim, 8),
-        "projection": lambda: module.Projection(args.hidden_dim, args.projection_dim),
+        "transition_model": lambda: module.TransitionModel(args.feature_dim, NUM_ACTIONS, 8),
+        "reward_decoder": lambda: module.RewardDecoder(args.feature_dim, 8),
+        "projection": lambda: module.Projection(args.feature_dim, args.projection_dim),
     }
     return {name: built[name]() for name in METHODS[script][0]} if script in METHODS else {}
 
@@ -205,7 +205,7 @@ def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
     from the buffer with its own generator, unclipped."""
     args = ns["args"]
     torch.manual_seed(args.seed)
-    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.hidden_dim)
+    agent = module.Agent(envs.CROSSING_OBS_DIM, NUM_ACTIONS, args.feature_dim)
     nets = method_networks(module, script, args)
     # The rollout's numpy storage, one env: (T, ...) tensors.
     obs, actions = torch.as_tensor(ns["obs"][:, 0]), torch.as_tensor(ns["actions"][:, 0])
@@ -289,7 +289,7 @@ def test_one_iteration_of_the_loop_matches_the_update(config, tmp_path, monkeypa
     argv = [
         *("--total-timesteps", "64", "--num-steps", "64", "--num-minibatches", "2"),
         *("--update-epochs", "2", "--learning-rate", "0.01", "--max-grad-norm", "0.1"),
-        *("--eval-frequency", "64", "--eval-episodes-per-layout", "1", "--no-progress-bar"),
+        *("--eval-frequency", "64", "--eval-episodes", "1", "--no-progress-bar"),
         *("--run-dir", str(tmp_path), "--run-name", "r", *extra),
     ]
     if script in (RAPID, DEEPS):

@@ -1596,6 +1596,17 @@ def measure_speed(cmd: Speed) -> Path:
     return out
 
 
+def version_cells(results: dict, script: str, key: str, digits: int, baseline: bool) -> list[str]:
+    """A script's measurement `key`, and with a baseline: the baseline's, then the speed-up
+    (a time per update shrinks, a rate grows)."""
+    new = results[script, ""][key]
+    if not baseline:
+        return [f"{new:.{digits}f}"]
+    old = results[script, "baseline"][key]
+    speedup = old / new if key.startswith("ms_") else new / old
+    return [f"{old:.{digits}f}", f"{new:.{digits}f}", f"{speedup:.2f}x"]
+
+
 def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_floor: float) -> str:
     """results/speed.md from the measurements of `measure_speed`."""
     baseline = f" beside the scripts at `{cmd.baseline}`" if cmd.baseline else ""
@@ -1625,13 +1636,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_flo
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for script in SPEED_SCRIPTS["cartpole"]:
         new = results[script, ""]
-        row = [f"`{script}`"]
-        if has_baseline:
-            old = results[script, "baseline"]
-            row += [f"{old['ms_per_update']:.2f}", f"{new['ms_per_update']:.2f}"]
-            row += [f"{old['ms_per_update'] / new['ms_per_update']:.2f}x"]
-        else:
-            row += [f"{new['ms_per_update']:.2f}"]
+        row = [f"`{script}`", *version_cells(results, script, "ms_per_update", 2, has_baseline)]
         bound_ms = 1e3 * new["flops"] / rate
         row += [f"{new['ms_per_update'] / results[sac, '']['ms_per_update']:.2f}x"]
         row += [
@@ -1657,13 +1662,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_flo
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for script in SPEED_SCRIPTS["crossing"]:
         new, base = results[script, ""], results[ppo, ""]
-        row = [f"`{script}`"]
-        if has_baseline:
-            old = results[script, "baseline"]
-            row += [f"{old['train_sps']:.0f}", f"{new['train_sps']:.0f}"]
-            row += [f"{new['train_sps'] / old['train_sps']:.2f}x"]
-        else:
-            row += [f"{new['train_sps']:.0f}"]
+        row = [f"`{script}`", *version_cells(results, script, "train_sps", 0, has_baseline)]
         row += [f"{new['train_sps'] / floor:.2f}", f"{base['train_sps'] / new['train_sps']:.2f}x"]
         row += [f"{new['short_sps']:.0f}", f"{new['short_sps'] / short_floor:.2f}"]
         row += [f"{base['short_sps'] / new['short_sps']:.2f}x"]

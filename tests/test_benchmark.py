@@ -839,3 +839,22 @@ def test_help_names_each_value_and_default(subcommand, capsys):
     text = capsys.readouterr().out
     assert "--experiment" in text or subcommand == "speed"
     assert "{None}" not in text and "(default: None)" not in text
+
+
+def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
+    """Without --baseline: one measurement column per family, ratios to the family's base."""
+    results = {
+        (script, ""): {"ms_per_update": 10.0 * (i + 1), "flops": 5e8}
+        for i, script in enumerate(benchmark.SPEED_SCRIPTS["cartpole"])
+    }
+    results |= {
+        (script, ""): {"train_sps": 4000.0 / (i + 1), "short_sps": 2000.0 / (i + 1)}
+        for i, script in enumerate(benchmark.SPEED_SCRIPTS["crossing"])
+    }
+    cmd = benchmark.Speed(root=str(tmp_path))
+    text = benchmark.format_speed(cmd, results, 100e9, 8000.0, 4000.0)
+    assert "baseline" not in text and "speed-up" not in text
+    # dbc_sac: 20 ms, 2.00x SAC's 10 ms; 0.5 GFLOP at 100 GFLOP/s = 5 ms, a quarter of 20
+    assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.50 | 5.00 | 0.25 |" in text
+    # rapid: 2000 steps/s = 0.25 of 8000, 2.00x PPO's time per step; short: 1000 of 4000
+    assert "| `rapid_ppo.py` | 2000 | 0.25 | 2.00x | 1000 | 0.25 | 2.00x |" in text

@@ -1169,14 +1169,32 @@ def write_report(
     total_timesteps=None takes the runs at the scripts' default length; N takes a
     `--total-timesteps N` sweep (run names ending in `__stepsN`), so lengths never mix.
     """
-    runs = [r for r in load_runs(experiment, root) if r["steps"] == total_timesteps]
-    if not runs:
+    found = [r for r in load_runs(experiment, root) if r["steps"] == total_timesteps]
+    if not found:
         raise SystemExit(
             f"error: no finished runs (summary.json) under {Path(root) / experiment}"
             + ("" if total_timesteps is None else f" with __steps{total_timesteps}")
         )
+    # A table rests only on runs whose code is known (summary.json's code_version).
+    runs = [r for r in found if r["summary"].get("code_version")]
+    unversioned = sorted(r["path"].name for r in found if not r["summary"].get("code_version"))
+    left_out = (
+        f"Left out: {len(unversioned)} run{'s' * (len(unversioned) != 1)} whose summary.json "
+        f"records no code version ({', '.join(unversioned)})."
+        if unversioned
+        else "Left out: no run (every summary.json records its code version)."
+    )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
     out_profile = Path(out_dir) / f"{experiment}_profile.png"
+    if not runs:  # nothing to tabulate: say so, and drop the figures of an earlier report
+        out_md.parent.mkdir(parents=True, exist_ok=True)
+        out_png.unlink(missing_ok=True)
+        out_profile.unlink(missing_ok=True)
+        out_md.write_text(
+            f"# {experiment}: results\n\nNo run with a recorded code version. {left_out}\n"
+        )
+        print(f"wrote {out_md} (no run with a recorded code version)")
+        return out_md
     plot_curves(experiment, runs, out_png)
     plot_profile(experiment, runs, out_profile)
     if experiment == "noise-frontier":
@@ -1199,6 +1217,7 @@ def write_report(
             format_table(experiment, runs),
             f"Paper's reported result: {PAPER_RESULTS[experiment]}",
             format_code_versions(runs),
+            left_out,
             f"![curves]({out_png.name})",
         ]
         + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])

@@ -626,6 +626,7 @@ def test_report_never_mixes_run_lengths(tmp_path):
         summary = {
             "metrics": {"final_eval_return": value},
             "sps": 1.0,
+            "code_version": "abc",
             "args": {"total_timesteps": steps},
         }
         (folder / "summary.json").write_text(json.dumps(summary))
@@ -858,3 +859,24 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.50 | 5.00 | 0.25 |" in text
     # rapid: 2000 steps/s = 0.25 of 8000, 2.00x PPO's time per step; short: 1000 of 4000
     assert "| `rapid_ppo.py` | 2000 | 0.25 | 2.00x | 1000 | 0.25 | 2.00x |" in text
+
+
+def test_report_leaves_out_runs_without_a_code_version(tmp_path):
+    """Tables rest only on runs whose code is known; the others are named, not tabulated."""
+    root = tmp_path / "bench" / "crossing"
+    unversioned = crossing_summary(0.9, 0.75)
+    del unversioned["code_version"]
+    for name, summary in (("ppo__seed1", crossing_summary(0.8, 0.25)), ("ppo__seed2", unversioned)):
+        (root / name).mkdir(parents=True)
+        (root / name / "summary.json").write_text(json.dumps(summary))
+    text = benchmark.write_report(
+        "crossing", str(tmp_path / "bench"), str(tmp_path / "out")
+    ).read_text()
+    assert "| PPO | **0.800 (0.000)** | **0.250 (0.000)** |" in text  # seed 1 alone
+    assert "Left out: 1 run whose summary.json records no code version (ppo__seed2)." in text
+    (root / "ppo__seed1" / "summary.json").write_text(json.dumps(unversioned))
+    text = benchmark.write_report(
+        "crossing", str(tmp_path / "bench"), str(tmp_path / "out")
+    ).read_text()
+    assert "No run with a recorded code version" in text and "ppo__seed1, ppo__seed2" in text
+    assert not (tmp_path / "out" / "crossing.png").exists()

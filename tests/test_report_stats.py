@@ -289,6 +289,7 @@ def write_summary(root, experiment, name, metrics) -> None:
     folder.mkdir(parents=True)
     value = next(iter(metrics.values()))
     summary = {"metrics": metrics, "sps": 10.0, "args": {"total_timesteps": 1000}}
+    summary["code_version"] = "abc"
     summary["eval_curve"] = [[500, value / 2], [1000, value]]
     (folder / "summary.json").write_text(json.dumps(summary))
 

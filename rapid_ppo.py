@@ -199,9 +199,6 @@ class Agent(nn.Module):
         self.actor = layer_init(nn.Linear(feature_dim, num_actions), std=0.01)
         self.critic = layer_init(nn.Linear(feature_dim, 1), std=1.0)
 
-    def get_value(self, x: torch.Tensor) -> torch.Tensor:
-        return self.critic(self.encoder(x))
-
     def get_action_and_value(self, x: torch.Tensor, action: Optional[torch.Tensor] = None):
         """(action, log pi(action), entropy, value, phi(x)); samples an action if none is given.
 

@@ -101,6 +101,11 @@ SAVED_NETWORKS = {
 }
 
 
+def value_of(agent, x):
+    """V(x) = critic(phi(x)), the agent's value head on its encoder."""
+    return agent.critic(agent.encoder(x))
+
+
 def iteration_steps(total: int) -> list[int]:
     return list(range(NUM_STEPS, total + 1, NUM_STEPS))
 
@@ -392,9 +397,9 @@ def test_rewards_bootstrap_only_true_truncations(cycle_run, script, end_mode):
     np.testing.assert_array_equal(ns["episode_ends"][:, 0], ends.astype(np.float32))
     with torch.no_grad():
         # The agent did not move (learning rate 1e-12): its values are those of the rollout.
-        values = agent.get_value(torch.as_tensor(ns["obs"][:, 0]))[:, 0]
+        values = value_of(agent, torch.as_tensor(ns["obs"][:, 0]))[:, 0]
         torch.testing.assert_close(values, torch.as_tensor(ns["values"][:, 0]))
-        final_value = float(agent.get_value(torch.as_tensor(cycle_obs(CYCLE_LENGTH))[None]))
+        final_value = float(value_of(agent, torch.as_tensor(cycle_obs(CYCLE_LENGTH))[None]))
     bootstrap = gamma * final_value if end_mode == "truncated" else 0.0
     expected = np.where(ends, CYCLE_REWARD + bootstrap, 0.0)
     np.testing.assert_allclose(ns["rewards"][:, 0], expected, rtol=1e-6, atol=1e-6)

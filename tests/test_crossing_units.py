@@ -34,6 +34,11 @@ RANKING_MODULES = (rapid_ppo, deeps_ppo_crossing)
 MODEL_MODULES = (dbc_ppo_crossing, deeps_ppo_crossing)
 
 
+def value_of(agent, x):
+    """V(x) = critic(phi(x)), the agent's value head on its encoder."""
+    return agent.critic(agent.encoder(x))
+
+
 def by_name(modules):
     return pytest.mark.parametrize("module", modules, ids=lambda m: m.__name__)
 
@@ -214,7 +219,7 @@ def test_log_prob_entropy_value_match_categorical(module):
         NUM_ACTIONS
     )  # the peaked policy is tested
     torch.testing.assert_close(h, agent.encoder(x))
-    torch.testing.assert_close(value, agent.get_value(x))
+    torch.testing.assert_close(value, value_of(agent, x))
     # A sampled action's log-probability is that of the action returned.
     sampled, sampled_log_prob, _, _, _ = agent.get_action_and_value(x)
     torch.testing.assert_close(sampled_log_prob, dist.log_prob(sampled))

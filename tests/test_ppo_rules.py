@@ -27,6 +27,11 @@ MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: de
 OBS, FEATURES, BATCH = 6, 16, 64
 
 
+def value_of(agent, x):
+    """V(x) = critic(phi(x)), the agent's value head on its encoder."""
+    return agent.critic(agent.encoder(x))
+
+
 def by_script(scripts=MODULES):
     return pytest.mark.parametrize("script", list(scripts))
 
@@ -211,14 +216,14 @@ def replay_iteration(module, script: str, ns) -> tuple[dict, list[float]]:
     obs, actions = torch.as_tensor(ns["obs"][:, 0]), torch.as_tensor(ns["actions"][:, 0])
     stored_values, logprobs = torch.as_tensor(ns["values"][:, 0]), ns["b_logprobs"]
     with torch.no_grad():  # the replica collected this rollout
-        torch.testing.assert_close(agent.get_value(obs)[:, 0], stored_values)
+        torch.testing.assert_close(value_of(agent, obs)[:, 0], stored_values)
         log_pi = torch.log_softmax(agent.actor(agent.encoder(obs)), dim=-1)
         rows = torch.arange(len(actions))
         torch.testing.assert_close(log_pi[rows, actions], logprobs)
         cdf = log_pi.exp().cumsum(dim=-1)
         uniform = torch.cat([torch.rand(1, 1) for _ in range(len(actions))]) * cdf[:, -1:]
         assert torch.equal((cdf < uniform).sum(dim=-1), actions)
-        next_value = agent.get_value(torch.as_tensor(ns["next_obs"]))[:, 0]
+        next_value = value_of(agent, torch.as_tensor(ns["next_obs"]))[:, 0]
     values = stored_values
     rewards, ends = torch.as_tensor(ns["rewards"][:, 0]), torch.as_tensor(ns["episode_ends"][:, 0])
     advantages = hand_gae(rewards, values, ends, next_value[0], args.gamma, 0.95)

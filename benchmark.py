@@ -70,6 +70,8 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         # The project's ablation: the forward-model loss alone shapes the encoder.
         "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
+        # The candidate fix of the metric's collapse: Polyak copies of T and psi in the target.
+        "deeps-polyak": ("DeePS, Polyak target", "deeps_sac.py", "--deeps-target-tau 0.005"),
         # The project's extension: every method with a standard SAC's initial temperature.
         "sac-alpha1": ("SAC, α₀ = 1", "sac_continuous_cartpole.py", ALPHA1),
         "dbc-alpha1": ("DBC, α₀ = 1", "dbc_sac.py", ALPHA1),
@@ -91,6 +93,11 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "dbc": ("DBC", "dbc_ppo_crossing.py", ""),
         "deeps": ("DeePS", "deeps_ppo_crossing.py", ""),
         "deeps-model-only": ("DeePS, model only", "deeps_ppo_crossing.py", "--deeps-coef 0"),
+        "deeps-polyak": (
+            "DeePS, Polyak target",
+            "deeps_ppo_crossing.py",
+            "--deeps-target-tau 0.001",
+        ),
     },
     # Sparse reward, sigma in FRONTIER_NOISE_LEVELS with 8 noise dimensions, and sigma = 1 with
     # 32 (the "-32d" methods run at sigma = 1 only, see METHOD_NOISE_LEVELS).

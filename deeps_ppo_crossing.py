@@ -16,6 +16,7 @@ Run:
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -129,6 +130,8 @@ class Args:
     """hidden width of the forward model"""
     projection_dim: int = 32
     """output width of the projection psi (the metric space is [-1, 1]^projection_dim)"""
+    deeps_target_tau: float = 1.0
+    """W reads Polyak copies of T and psi, moved this far towards them after every step; 1: the online T and psi"""
 
 
 # Flags that must be > 0; check_args adds the range rules of the others.
@@ -170,6 +173,7 @@ def check_args(args: Args) -> list[str]:
         "aggregation_start": (lambda v: v >= 0, "be >= 0"),
         "deeps_coef": (lambda v: v >= 0.0, "be >= 0"),
         "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "deeps_target_tau": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
         **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
     }
     errors = [
@@ -545,9 +549,11 @@ def representation_losses(
     gamma: float,
     perm: torch.Tensor,
     aggregating: bool = True,
+    target_nets: tuple[TransitionModel, Projection] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Forward-model loss (always) and DeePS loss (once aggregating) on a minibatch, unweighted;
-    batch["h"] is phi(obs) from the PPO loss, so that both losses share one graph."""
+    batch["h"] is phi(obs) from the PPO loss, so that both losses share one graph. The target's
+    next states come from `target_nets` (T, psi), by default the online ones."""
     h = batch["h"]
     with torch.no_grad():
         next_h = agent.encoder(batch["next_obs"])
@@ -556,7 +562,8 @@ def representation_losses(
     if aggregating:
         with torch.no_grad():
             probs = torch.softmax(agent.actor(h), dim=-1)
-            target = deeps_target(probs, next_latents(transition_model, projection, h), gamma, perm)
+            next_z = next_latents(*(target_nets or (transition_model, projection)), h)
+            target = deeps_target(probs, next_z, gamma, perm)
         losses["deeps_loss"] = deeps_loss(projection(h), target, perm)
     return losses
 
@@ -570,6 +577,7 @@ def metric_diagnostics(
     gamma: float,
     perm: torch.Tensor,
     aggregating: bool = True,
+    target_nets: tuple[TransitionModel, Projection] | None = None,
 ) -> dict[str, torch.Tensor]:
     """The metric's batch means on the pairs of representation_losses (same arguments): learned
     distance, policy distance, the embedding's spread, and once aggregating the target."""
@@ -582,9 +590,15 @@ def metric_diagnostics(
         "embedding_std": z.std(dim=0).mean(),
     }
     if aggregating:
-        next_z = next_latents(transition_model, projection, h)
+        next_z = next_latents(*(target_nets or (transition_model, projection)), h)
         metric["target"] = deeps_target(probs, next_z, gamma, perm).mean()
     return metric
+
+
+def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
+    """Polyak averaging: target <- tau * online + (1 - tau) * target."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), tau)
 
 
 def encoder_grad_norms(
@@ -666,6 +680,10 @@ if __name__ == "__main__":
     projection = Projection(args.feature_dim, args.projection_dim)
     transition_model, projection = transition_model.to(device), projection.to(device)
     params = [*agent.parameters(), *transition_model.parameters(), *projection.parameters()]
+    # The target's next-state term W: online T and psi, or slowly moving copies (as MICo's
+    # target network), so that shrinking psi does not shrink its own target at once.
+    polyak = args.deeps_target_tau < 1.0
+    target_nets = (copy.deepcopy(transition_model), copy.deepcopy(projection)) if polyak else None
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
     optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
     # RAPID: ranking buffer, fed with each finished episode's (observation, action) rows.
@@ -784,7 +802,14 @@ if __name__ == "__main__":
                 batch = {"h": h, "actions": b_actions[mb_inds], "next_obs": b_next_obs[mb_inds]}
                 perm = torch.randperm(len(mb_inds), device=device)
                 repr_losses = representation_losses(
-                    batch, agent, transition_model, projection, args.gamma, perm, aggregating
+                    batch,
+                    agent,
+                    transition_model,
+                    projection,
+                    args.gamma,
+                    perm,
+                    aggregating,
+                    target_nets,
                 )
                 terms = {
                     "rl_loss": loss,
@@ -798,13 +823,23 @@ if __name__ == "__main__":
                     grad_norms = encoder_grad_norms(terms, agent.encoder)
                 if _epoch == args.update_epochs - 1 and start + minibatch_size == batch_size:
                     metric = metric_diagnostics(
-                        batch, agent, transition_model, projection, args.gamma, perm, aggregating
+                        batch,
+                        agent,
+                        transition_model,
+                        projection,
+                        args.gamma,
+                        perm,
+                        aggregating,
+                        target_nets,
                     )
                 loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()
                 clip_grad_norm(params, args.max_grad_norm)
                 optimizer.step()
+                if polyak:
+                    soft_update(transition_model, target_nets[0], args.deeps_target_tau)
+                    soft_update(projection, target_nets[1], args.deeps_target_tau)
 
         # RAPID: imitate the ranking buffer, `imitation_steps` per finished episode (no clipping).
         for _ in range(args.imitation_steps * finished_episodes):

@@ -19,6 +19,7 @@ Run:
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -126,6 +127,8 @@ class Args:
     """hidden width of the forward model"""
     projection_dim: int = 32
     """output width of the projection psi (the metric space is [-1, 1]^projection_dim)"""
+    deeps_target_tau: float = 1.0
+    """the target's next states use Polyak copies of T and psi, moved this far with the critic's targets; 1: the online T and psi"""
     intrinsic_reward: bool = False
     """the stored reward adds coef * min(forward-model error, cap) (never in evaluation)"""
     intrinsic_coef: float = 2.0
@@ -171,6 +174,7 @@ def check_args(args: Args) -> list[str]:
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
         "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
         "deeps_coef": (lambda v: v >= 0.0, "be >= 0"),
+        "deeps_target_tau": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
         "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_coef": (lambda v: v >= 0.0, "be >= 0"),
         "intrinsic_cap": (lambda v: v >= 0.0, "be >= 0"),
@@ -373,12 +377,15 @@ def representation_losses(
     actor: Actor,
     gamma: float,
     perm: torch.Tensor,
+    target_nets: tuple[TransitionModel, nn.Module] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """DeePS's loss and the forward-model loss on a batch, unweighted."""
+    """DeePS's loss and the forward-model loss on a batch, unweighted. The target's next states
+    come from `target_nets` (T, psi), by default the online ones."""
     h = encoder(batch["obs"])
     with torch.no_grad():
         next_h = encoder(batch["next_obs"])
-        target, _ = policy_target(h, transition_model, projection, actor, gamma, perm)
+        target_model, target_projection = target_nets or (transition_model, projection)
+        target, _ = policy_target(h, target_model, target_projection, actor, gamma, perm)
     pred_next_h = transition_model(h, batch["actions"])  # T is trained on the buffer's actions
     return {
         "deeps_loss": deeps_loss(projection(h), target, perm),
@@ -395,11 +402,13 @@ def metric_diagnostics(
     actor: Actor,
     gamma: float,
     perm: torch.Tensor,
+    target_nets: tuple[TransitionModel, nn.Module] | None = None,
 ) -> dict[str, torch.Tensor]:
     """The metric's batch means on the pairs of representation_losses (same arguments): learned
     distance, target, policy distance and the embedding's spread (diagnostics)."""
     h = encoder(batch["obs"])
-    target, policy_dist = policy_target(h, transition_model, projection, actor, gamma, perm)
+    target_model, target_projection = target_nets or (transition_model, projection)
+    target, policy_dist = policy_target(h, target_model, target_projection, actor, gamma, perm)
     z = projection(h)
     return {
         "learned_distance": latent_distance(z, z[perm]).mean(),
@@ -640,6 +649,10 @@ if __name__ == "__main__":
         [*encoder.parameters(), *projection.parameters()], lr=args.encoder_lr, fused=True
     )
     model_optimizer = optim.Adam(transition_model.parameters(), lr=args.model_lr, fused=True)
+    # The target's next states: online T and psi, or slowly moving copies (as MICo's target
+    # network), so that shrinking psi does not shrink its own target at once.
+    polyak = args.deeps_target_tau < 1.0
+    target_nets = (copy.deepcopy(transition_model), copy.deepcopy(projection)) if polyak else None
     optimizers = [q_optimizer, actor_optimizer, a_optimizer, encoder_optimizer, model_optimizer]
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
@@ -733,7 +746,14 @@ if __name__ == "__main__":
                 # DeePS: representation step, 0.5 * DeePS loss + forward model.
                 perm = torch.randperm(args.batch_size, device=device)
                 repr_losses = representation_losses(
-                    data, encoder, transition_model, projection, actor, args.gamma, perm
+                    data,
+                    encoder,
+                    transition_model,
+                    projection,
+                    actor,
+                    args.gamma,
+                    perm,
+                    target_nets,
                 )
                 repr_terms = {
                     "deeps_loss": args.deeps_coef * repr_losses["deeps_loss"],
@@ -743,7 +763,14 @@ if __name__ == "__main__":
                 if log_now:
                     grad_norms.update(encoder_grad_norms(repr_terms, encoder))
                     metric = metric_diagnostics(
-                        data, encoder, transition_model, projection, actor, args.gamma, perm
+                        data,
+                        encoder,
+                        transition_model,
+                        projection,
+                        actor,
+                        args.gamma,
+                        perm,
+                        target_nets,
                     )
                 encoder_optimizer.zero_grad()
                 model_optimizer.zero_grad()
@@ -768,6 +795,9 @@ if __name__ == "__main__":
                     soft_update(encoder, encoder_target, args.tau)
                     soft_update(qf1, qf1_target, args.tau)
                     soft_update(qf2, qf2_target, args.tau)
+                    if polyak:
+                        soft_update(transition_model, target_nets[0], args.deeps_target_tau)
+                        soft_update(projection, target_nets[1], args.deeps_target_tau)
 
                 if log_now:
                     losses = {

@@ -78,6 +78,11 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             ("--deeps-coef", "0"),
             {**NO_IR, "latent_constraint": "projection", "deeps_coef": 0.0},
         ),
+        "deeps-polyak": (
+            "deeps_sac.py",
+            ("--deeps-target-tau", "0.005"),
+            {**NO_IR, "deeps_target_tau": 0.005, "deeps_coef": 0.5},
+        ),
         "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0}),
         "dbc-alpha1": ("dbc_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
         "deeps-alpha1": ("deeps_sac.py", ("--init-alpha", "1.0"), {"init_alpha": 1.0, **NO_IR}),
@@ -102,6 +107,11 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
         "dbc": ("dbc_ppo_crossing.py", (), {}),
         "deeps": ("deeps_ppo_crossing.py", (), {}),
         "deeps-model-only": ("deeps_ppo_crossing.py", ("--deeps-coef", "0"), {"deeps_coef": 0.0}),
+        "deeps-polyak": (
+            "deeps_ppo_crossing.py",
+            ("--deeps-target-tau", "0.001"),
+            {"deeps_target_tau": 0.001},
+        ),
     },
     "noise-frontier": {
         "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"sparsity": 0.01}),

@@ -495,3 +495,23 @@ def test_docstring_run_commands_are_valid(script):
         repeated = sorted({f for f in flags if flags.count(f) > 1})
         assert not repeated, f"{script} docstring repeats {repeated}: {' '.join(argv)}"
         assert module.check_args(tyro.cli(module.Args, args=argv)) == []
+
+
+def test_deeps_polyak_target_changes_only_the_aggregation_phase(crossing_runs):
+    """--deeps-target-tau < 1 draws no randomness and acts only through W: the run's numbers
+    match the online form's until the switch and part after it; the copies lag the online T."""
+    online, polyak = crossing_runs("deeps"), crossing_runs("deeps", "--deeps-target-tau", "0.5")
+    for tag in ("losses/transition_loss", "losses/policy_loss"):
+        before = [(s, v) for s, v in online.scalars[tag] if s <= SWITCH]
+        assert [(s, v) for s, v in polyak.scalars[tag] if s <= SWITCH] == before, tag
+    assert polyak.scalars["losses/deeps_loss"] != online.scalars["losses/deeps_loss"]
+    target_model, target_projection = polyak.namespace["target_nets"]
+    for copy_net, net in ((target_model, "transition_model"), (target_projection, "projection")):
+        live = polyak.namespace[net].state_dict()
+        assert any(not torch.equal(v, live[k]) for k, v in copy_net.state_dict().items()), net
+    # A copy moved at a vanishing rate keeps its initial weights: the moved ones left them.
+    frozen = crossing_runs("deeps", "--deeps-target-tau", "1e-30").namespace["target_nets"]
+    for moved, kept in zip((target_model, target_projection), frozen):
+        kept = kept.state_dict()
+        assert any(not torch.equal(v, kept[k]) for k, v in moved.state_dict().items())
+    assert online.namespace["target_nets"] is None

@@ -5,6 +5,7 @@ distance, metric and loss, against hand values."""
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections import Counter, defaultdict
@@ -808,3 +809,49 @@ def test_deeps_representation_losses_and_metric_diagnostics(aggregating):
         assert h.grad.abs().sum() > 0
         assert projection.net[0].weight.grad.abs().sum() > 0
         assert all(p.grad is None for p in (*model.parameters(), *agent.parameters()))
+
+
+def test_deeps_target_nets_compute_the_next_states():
+    """--deeps-target-tau < 1: W reads the copies of T and psi; the learned distance, the
+    forward-model loss and the gradients stay with the online networks."""
+    agent, model, mb, perm = model_batch(deeps_ppo_crossing, seed=7)
+    projection = deeps_ppo_crossing.Projection(16, 8)
+    target_model, target_projection = copy.deepcopy(model), copy.deepcopy(projection)
+    with torch.no_grad():
+        for p in (*target_model.parameters(), *target_projection.parameters()):
+            p.add_(0.3 * torch.randn_like(p))
+    args = (mb, agent, model, projection, 0.99, perm, True)
+    copies = (target_model, target_projection)
+    losses = deeps_ppo_crossing.representation_losses(*args, copies)
+    metric = deeps_ppo_crossing.metric_diagnostics(*args, copies)
+    online = deeps_ppo_crossing.representation_losses(*args)
+    h = mb["h"]
+    with torch.no_grad():
+        probs = torch.softmax(agent.actor(h), dim=-1)
+        actions = [torch.full((8,), a, dtype=torch.long) for a in range(NUM_ACTIONS)]
+        next_z = torch.stack([target_projection(target_model(h, a)) for a in actions], 1)
+        pair = (next_z[:, :, None, :] - next_z[perm][:, None, :, :]).abs().mean(-1)
+        w = (probs[:, :, None] * probs[perm][:, None, :] * pair).sum((1, 2))
+        target = 0.01 * 0.5 * (probs - probs[perm]).abs().sum(1) + 0.99 * w
+        z = projection(h)
+        learned = (z - z[perm]).abs().mean(1)
+    torch.testing.assert_close(metric["target"], target.mean())
+    torch.testing.assert_close(losses["deeps_loss"], ((learned - target) ** 2).mean())
+    assert not torch.equal(losses["deeps_loss"], online["deeps_loss"])
+    torch.testing.assert_close(losses["transition_loss"], online["transition_loss"])
+    (losses["deeps_loss"] + losses["transition_loss"]).backward()
+    assert all(
+        p.grad is None for p in (*target_model.parameters(), *target_projection.parameters())
+    )
+    assert projection.net[0].weight.grad.abs().sum() > 0
+
+
+def test_crossing_soft_update_is_polyak_averaging():
+    online, target = deeps_ppo_crossing.Projection(16, 8), deeps_ppo_crossing.Projection(16, 8)
+    before = [p.detach().clone() for p in target.parameters()]
+    online_before = [p.detach().clone() for p in online.parameters()]
+    deeps_ppo_crossing.soft_update(online, target, 0.25)
+    for p, tp, old in zip(online.parameters(), target.parameters(), before):
+        torch.testing.assert_close(tp, 0.25 * p + 0.75 * old)
+    for p, old in zip(online.parameters(), online_before):
+        assert torch.equal(p, old)

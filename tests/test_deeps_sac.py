@@ -197,3 +197,34 @@ def test_representation_losses_without_projection(nets, max_norm):
     torch.testing.assert_close(losses["deeps_loss"].detach(), expected)
     if max_norm is not None:
         assert h.norm(dim=1).max() <= max_norm * (1 + 1e-5)
+
+
+def test_target_nets_compute_the_next_states(nets):
+    """--deeps-target-tau < 1: the target's next states come from the copies of T and psi,
+    while the learned distance and the forward-model loss stay on the online networks."""
+    encoder, transition_model, projection, actor = nets
+    target_model, target_projection = copy.deepcopy(transition_model), copy.deepcopy(projection)
+    with torch.no_grad():
+        for p in (*target_model.parameters(), *target_projection.parameters()):
+            p.add_(0.3 * torch.randn_like(p))
+    data, perm = make_batch(8), torch.randperm(8)
+    copies = (target_model, target_projection)
+    losses = deeps_sac.representation_losses(data, *nets, 0.99, perm, copies)
+    metric = deeps_sac.metric_diagnostics(data, *nets, 0.99, perm, copies)
+    online = deeps_sac.representation_losses(data, *nets, 0.99, perm)
+    with torch.no_grad():
+        h = encoder(data["obs"])
+        mean, _ = actor(h)
+        dist = (torch.tanh(mean) - torch.tanh(mean[perm])).abs().mean(1)
+        next_z = target_projection(target_model(h, torch.tanh(mean)))
+        target_ref = 0.01 * dist + 0.99 * (next_z - next_z[perm]).abs().mean(1)
+        z = projection(h)
+        deeps_ref = ((z - z[perm]).abs().mean(1) - target_ref).pow(2).mean()
+    torch.testing.assert_close(losses["deeps_loss"].detach(), deeps_ref)
+    torch.testing.assert_close(metric["target"], target_ref.mean())
+    assert not torch.equal(losses["deeps_loss"], online["deeps_loss"])
+    torch.testing.assert_close(losses["transition_loss"], online["transition_loss"])
+    # The copies get no gradient; psi's comes from the learned distance alone.
+    (losses["deeps_loss"] + losses["transition_loss"]).backward()
+    assert grads_are_none(target_model) and grads_are_none(target_projection)
+    assert grads_are_nonzero(projection)

@@ -15,6 +15,8 @@ point with zero self-distances; (b) checks that one, and that it bounds the W1 P
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -41,21 +43,37 @@ def lookup_distance(table: torch.Tensor):
     return lambda u, v: table[u[..., 0], v[..., 0]]
 
 
-def fit_free_embedding(target_of, states, perm, loss_fn, dims=16, steps=3000, seed=0):
-    """Adam on the loss of a free (state x dims) embedding; the target is recomputed from the
-    detached embedding at every step. Returns the learned distance table mean_k |z_x - z_y|."""
+def fit_free_embedding(
+    target_of, states, perm, loss_fn, dims=16, steps=3000, seed=0, soft_update=None, tau=1.0
+):
+    """Adam on the loss of a free (state x dims) embedding; the target is recomputed at every
+    step from the detached embedding, or with `soft_update` and tau < 1 from a Polyak copy of it
+    moved by the script's own rule after each step (--deeps-target-tau). Returns the learned
+    distance table mean_k |z_x - z_y|."""
     torch.manual_seed(seed)
-    z = torch.nn.Parameter(0.1 * torch.randn(NUM_STATES, dims))
+    embedding = torch.nn.ParameterDict(
+        {"z": torch.nn.Parameter(0.1 * torch.randn(NUM_STATES, dims))}
+    )
+    target_embedding = copy.deepcopy(embedding)
+    z = embedding["z"]
     optimizer = torch.optim.Adam([z], lr=0.01)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1 - step / steps)
     for _ in range(steps):
-        loss = loss_fn(z[states], target_of(z.detach()), perm)
+        target_z = z.detach() if tau == 1.0 else target_embedding["z"].detach()
+        loss = loss_fn(z[states], target_of(target_z), perm)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         schedule.step()
+        if tau < 1.0:
+            soft_update(embedding, target_embedding, tau)
     with torch.no_grad():
         return (z[:, None] - z[None]).abs().mean(-1)
+
+
+# The scripts' target forms: online (tau 1), and Polyak copies at a rate that lags the embedding
+# by about 20 of the 3,000 steps.
+TAUS = pytest.mark.parametrize("tau", [1.0, 0.05], ids=["online", "polyak"])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -102,7 +120,8 @@ def test_sac_target_iterated_with_exact_next_states_converges_to_the_psm(monkeyp
     torch.testing.assert_close(table, sac_psm(), atol=1e-6, rtol=0)
 
 
-def test_sac_loss_with_a_free_embedding_reaches_the_psm():
+@TAUS
+def test_sac_loss_with_a_free_embedding_reaches_the_psm(tau):
     _, _, states, perm = all_pairs(NUM_STATES, with_self=False)
     policy_dist = sac_policy_distance(states, perm)
     learned = fit_free_embedding(
@@ -110,6 +129,8 @@ def test_sac_loss_with_a_free_embedding_reaches_the_psm():
         states,
         perm,
         deeps_sac.deeps_loss,
+        soft_update=deeps_sac.soft_update,
+        tau=tau,
     )
     torch.testing.assert_close(learned, sac_psm(), atol=1e-4, rtol=0)
 
@@ -178,7 +199,8 @@ def test_crossing_target_iterated_with_exact_next_states_converges_to_its_fixed_
     assert exact.diagonal().min() > 0.5 * exact[~torch.eye(NUM_STATES, dtype=torch.bool)].min()
 
 
-def test_crossing_loss_with_a_free_embedding_reaches_the_zero_self_distance_fixed_point():
+@TAUS
+def test_crossing_loss_with_a_free_embedding_reaches_the_zero_self_distance_fixed_point(tau):
     _, _, states, perm = all_pairs(NUM_STATES, with_self=False)
     probs = CROSSING_PROBS[states]
     learned = fit_free_embedding(
@@ -186,6 +208,8 @@ def test_crossing_loss_with_a_free_embedding_reaches_the_zero_self_distance_fixe
         states,
         perm,
         deeps_ppo_crossing.deeps_loss,
+        soft_update=deeps_ppo_crossing.soft_update,
+        tau=tau,
     )
     reachable = crossing_fixed_point(zero_self_distance=True)
     torch.testing.assert_close(learned, reachable, atol=1e-4, rtol=0)

@@ -1288,11 +1288,12 @@ def load_diagnostics_curve(run: dict) -> dict[str, np.ndarray]:
 
 def format_diagnostics(runs: list[dict]) -> str:
     """Per run, the second-half medians that summary.json keeps: each term's gradient norm on the
-    encoder, the metric's over the forward model's, and the learned distance against its target."""
+    encoder, the metric's over the forward model's, the learned distance against its target, and
+    the next states' distance as the forward model predicts it over the observed one (DeePS)."""
     lines = [
         "| run | metric grad | model grad | RL grad | metric / model | learned distance "
-        "| target | policy or reward distance | embedding std |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| target | policy or reward distance | embedding std | predicted / observed next |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for run in runs:
         d = run["summary"].get("diagnostics", {})
@@ -1300,6 +1301,9 @@ def format_diagnostics(runs: list[dict]) -> str:
         model_grad = d.get("grad_norms/transition_loss")
         distance = d.get("metric/policy_distance", d.get("metric/reward_distance"))
         ratio = metric_grad / model_grad if metric_grad is not None and model_grad else None
+        predicted = d.get("metric/predicted_next_distance")
+        observed = d.get("metric/observed_next_distance")
+        next_ratio = predicted / observed if predicted is not None and observed else None
         cells = [
             metric_grad,
             model_grad,
@@ -1309,6 +1313,7 @@ def format_diagnostics(runs: list[dict]) -> str:
             d.get("metric/target"),
             distance,
             d.get("metric/embedding_std"),
+            next_ratio,
         ]
         text = ["–" if v is None else f"{v:.3g}" for v in cells]
         lines.append(f"| {run['path'].name} | " + " | ".join(text) + " |")

@@ -580,14 +580,20 @@ def metric_diagnostics(
     target_nets: tuple[TransitionModel, Projection] | None = None,
 ) -> dict[str, torch.Tensor]:
     """The metric's batch means on the pairs of representation_losses (same arguments): learned
-    distance, policy distance, the embedding's spread, and once aggregating the target."""
+    distance, policy distance, the embedding's spread, the next states' distance in psi as T
+    predicts them (taken actions) and as observed, and once aggregating the target."""
     h = batch["h"]
     probs = torch.softmax(agent.actor(h), dim=-1)
     z = projection(h)
+    predicted_next_z = projection(transition_model(h, batch["actions"]))
+    observed_next_z = projection(agent.encoder(batch["next_obs"]))
     metric = {
         "learned_distance": latent_distance(z, z[perm]).mean(),
         "policy_distance": policy_distance(probs, probs[perm]).mean(),
         "embedding_std": z.std(dim=0).mean(),
+        # A T that draws next states together (predicted < observed) shrinks the fixed point.
+        "predicted_next_distance": latent_distance(predicted_next_z, predicted_next_z[perm]).mean(),
+        "observed_next_distance": latent_distance(observed_next_z, observed_next_z[perm]).mean(),
     }
     if aggregating:
         next_z = next_latents(*(target_nets or (transition_model, projection)), h)

@@ -405,16 +405,22 @@ def metric_diagnostics(
     target_nets: tuple[TransitionModel, nn.Module] | None = None,
 ) -> dict[str, torch.Tensor]:
     """The metric's batch means on the pairs of representation_losses (same arguments): learned
-    distance, target, policy distance and the embedding's spread (diagnostics)."""
+    distance, target, policy distance, the embedding's spread, and the next states' distance in
+    psi as T predicts them (buffer actions) and as observed (diagnostics)."""
     h = encoder(batch["obs"])
     target_model, target_projection = target_nets or (transition_model, projection)
     target, policy_dist = policy_target(h, target_model, target_projection, actor, gamma, perm)
     z = projection(h)
+    predicted_next_z = projection(transition_model(h, batch["actions"]))
+    observed_next_z = projection(encoder(batch["next_obs"]))
     return {
         "learned_distance": latent_distance(z, z[perm]).mean(),
         "target": target.mean(),
         "policy_distance": policy_dist.mean(),
         "embedding_std": z.std(dim=0).mean(),
+        # A T that draws next states together (predicted < observed) shrinks the fixed point.
+        "predicted_next_distance": latent_distance(predicted_next_z, predicted_next_z[perm]).mean(),
+        "observed_next_distance": latent_distance(observed_next_z, observed_next_z[perm]).mean(),
     }
 
 

@@ -803,6 +803,7 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
         d["metric/target"],
         d["metric/policy_distance"],
         d["metric/embedding_std"],
+        d["metric/predicted_next_distance"] / d["metric/observed_next_distance"],
     ]
     assert row[1:] == [f"{v:.3g}" for v in expected]
     saved = json.loads((run.path / benchmark.CURVE_FILE).read_text())

@@ -91,7 +91,7 @@ METRIC_TAGS = {
     DBC: {f"metric/{t}" for t in ("learned_distance", "target", "reward_distance")}
     | {"metric/embedding_std"},
     DEEPS: {f"metric/{t}" for t in ("learned_distance", "target", "policy_distance")}
-    | {"metric/embedding_std"},
+    | {"metric/embedding_std", "metric/predicted_next_distance", "metric/observed_next_distance"},
 }
 SAVED_NETWORKS = {
     PPO: {"agent"},

@@ -789,6 +789,12 @@ def test_deeps_representation_losses_and_metric_diagnostics(aggregating):
     torch.testing.assert_close(metric["policy_distance"], tv.mean())
     torch.testing.assert_close(metric["learned_distance"], learned.mean())
     torch.testing.assert_close(metric["embedding_std"], z.std(0).mean())
+    with torch.no_grad():
+        pred_z = projection(model(h, mb["actions"]))  # T's next state for the taken action
+        observed_z = projection(agent.encoder(mb["next_obs"]))
+    for name, next_z in (("predicted", pred_z), ("observed", observed_z)):
+        reference = (next_z - next_z[perm]).abs().mean(1).mean()
+        torch.testing.assert_close(metric[f"{name}_next_distance"], reference)
     assert ("target" in metric) == aggregating
     if aggregating:
         with torch.no_grad():

@@ -138,13 +138,29 @@ def test_representation_losses_and_metric_diagnostics(nets):
     torch.testing.assert_close(losses["deeps_loss"].detach(), deeps_ref)
     torch.testing.assert_close(losses["transition_loss"].detach(), transition_ref)
     # The diagnostics, each from its definition, with no gradient.
-    assert set(metric) == {"learned_distance", "target", "policy_distance", "embedding_std"}
+    assert set(metric) == {
+        "learned_distance",
+        "target",
+        "policy_distance",
+        "embedding_std",
+        "predicted_next_distance",
+        "observed_next_distance",
+    }
     assert not any(v.requires_grad for v in metric.values())
     torch.testing.assert_close(metric["learned_distance"], learned_ref.mean())
     torch.testing.assert_close(metric["target"], target_ref.mean())
     torch.testing.assert_close(metric["policy_distance"], dist.mean())
     std_ref = ((z - z.mean(0)).pow(2).sum(0) / 7).sqrt().mean()
     torch.testing.assert_close(metric["embedding_std"], std_ref)
+    # T's next states (the buffer's actions) and the observed ones, both through psi.
+    with torch.no_grad():
+        pred_z, observed_z = projection(pred), projection(encoder(data["next_obs"]))
+    torch.testing.assert_close(
+        metric["predicted_next_distance"], (pred_z - pred_z[perm]).abs().mean(1).mean()
+    )
+    torch.testing.assert_close(
+        metric["observed_next_distance"], (observed_z - observed_z[perm]).abs().mean(1).mean()
+    )
 
 
 def test_deeps_loss_uses_the_policy_not_the_buffer_actions(nets):

@@ -66,6 +66,8 @@ DIAGNOSTIC_TAGS = {
         *(f"grad_norms/{t}" for t in ("rl_loss", "deeps_loss", "transition_loss")),
         *(f"metric/{t}" for t in ("learned_distance", "target", "policy_distance")),
         "metric/embedding_std",
+        "metric/predicted_next_distance",
+        "metric/observed_next_distance",
     },
 }
 SCRIPT_TAGS = {

@@ -98,6 +98,12 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
             "deeps_ppo_crossing.py",
             "--deeps-target-tau 0.001",
         ),
+        # Without T in the target: one sample of W from the observed (on-policy) next states.
+        "deeps-observed": (
+            "DeePS, observed next states",
+            "deeps_ppo_crossing.py",
+            "--deeps-next-states observed",
+        ),
     },
     # Sparse reward, sigma in FRONTIER_NOISE_LEVELS with 8 noise dimensions, and sigma = 1 with
     # 32 (the "-32d" methods run at sigma = 1 only, see METHOD_NOISE_LEVELS).

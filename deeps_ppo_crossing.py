@@ -25,7 +25,7 @@ import sys
 import time
 from collections import defaultdict, deque
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -132,6 +132,8 @@ class Args:
     """output width of the projection psi (the metric space is [-1, 1]^projection_dim)"""
     deeps_target_tau: float = 1.0
     """W reads Polyak copies of T and psi, moved this far towards them after every step; 1: the online T and psi"""
+    deeps_next_states: Literal["model", "observed"] = "model"
+    """model: W from T's next state for every action; observed: one sample of W, the observed next states (on-policy actions)"""
 
 
 # Flags that must be > 0; check_args adds the range rules of the others.
@@ -536,6 +538,16 @@ def deeps_target(
     return (1 - gamma) * policy_dist + gamma * next_dist
 
 
+def observed_target(
+    probs: torch.Tensor, observed_next_z: torch.Tensor, gamma: float, perm: torch.Tensor
+) -> torch.Tensor:
+    """deeps_target with W_ij estimated by one sample, d(z'_i, z'_j) between the observed next
+    states: the rollout drew each action from the policy, independently per state (PPO is
+    on-policy), so this is a sample of the independent coupling, with no forward model in it."""
+    next_dist = latent_distance(observed_next_z, observed_next_z[perm])
+    return (1 - gamma) * policy_distance(probs, probs[perm]) + gamma * next_dist
+
+
 def deeps_loss(z: torch.Tensor, target: torch.Tensor, perm: torch.Tensor) -> torch.Tensor:
     """DeePS's loss: mean_i (d(z_i, z_j) - target_ij)^2, z = psi(phi(s)); the target is fixed."""
     return (latent_distance(z, z[perm]) - target.detach()).pow(2).mean()
@@ -550,10 +562,12 @@ def representation_losses(
     perm: torch.Tensor,
     aggregating: bool = True,
     target_nets: tuple[TransitionModel, Projection] | None = None,
+    observed_next: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Forward-model loss (always) and DeePS loss (once aggregating) on a minibatch, unweighted;
     batch["h"] is phi(obs) from the PPO loss, so that both losses share one graph. The target's
-    next states come from `target_nets` (T, psi), by default the online ones."""
+    next states come from `target_nets` (T, psi), by default the online ones; with
+    `observed_next`, from the observed next states instead of T."""
     h = batch["h"]
     with torch.no_grad():
         next_h = agent.encoder(batch["next_obs"])
@@ -562,8 +576,12 @@ def representation_losses(
     if aggregating:
         with torch.no_grad():
             probs = torch.softmax(agent.actor(h), dim=-1)
-            next_z = next_latents(*(target_nets or (transition_model, projection)), h)
-            target = deeps_target(probs, next_z, gamma, perm)
+            target_model, target_projection = target_nets or (transition_model, projection)
+            if observed_next:
+                target = observed_target(probs, target_projection(next_h), gamma, perm)
+            else:
+                next_z = next_latents(target_model, target_projection, h)
+                target = deeps_target(probs, next_z, gamma, perm)
         losses["deeps_loss"] = deeps_loss(projection(h), target, perm)
     return losses
 
@@ -578,6 +596,7 @@ def metric_diagnostics(
     perm: torch.Tensor,
     aggregating: bool = True,
     target_nets: tuple[TransitionModel, Projection] | None = None,
+    observed_next: bool = False,
 ) -> dict[str, torch.Tensor]:
     """The metric's batch means on the pairs of representation_losses (same arguments): learned
     distance, policy distance, the embedding's spread, the next states' distance in psi as T
@@ -596,8 +615,13 @@ def metric_diagnostics(
         "observed_next_distance": latent_distance(observed_next_z, observed_next_z[perm]).mean(),
     }
     if aggregating:
-        next_z = next_latents(*(target_nets or (transition_model, projection)), h)
-        metric["target"] = deeps_target(probs, next_z, gamma, perm).mean()
+        target_model, target_projection = target_nets or (transition_model, projection)
+        if observed_next:
+            observed_z = target_projection(agent.encoder(batch["next_obs"]))
+            metric["target"] = observed_target(probs, observed_z, gamma, perm).mean()
+        else:
+            next_z = next_latents(target_model, target_projection, h)
+            metric["target"] = deeps_target(probs, next_z, gamma, perm).mean()
     return metric
 
 
@@ -816,6 +840,7 @@ if __name__ == "__main__":
                     perm,
                     aggregating,
                     target_nets,
+                    args.deeps_next_states == "observed",
                 )
                 terms = {
                     "rl_loss": loss,
@@ -837,6 +862,7 @@ if __name__ == "__main__":
                         perm,
                         aggregating,
                         target_nets,
+                        args.deeps_next_states == "observed",
                     )
                 loss = sum(terms.values())
                 optimizer.zero_grad()

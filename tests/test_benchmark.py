@@ -112,6 +112,11 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             ("--deeps-target-tau", "0.001"),
             {"deeps_target_tau": 0.001},
         ),
+        "deeps-observed": (
+            "deeps_ppo_crossing.py",
+            ("--deeps-next-states", "observed"),
+            {"deeps_next_states": "observed", "deeps_target_tau": 1.0},
+        ),
     },
     "noise-frontier": {
         "sac-alpha1": ("sac_continuous_cartpole.py", ("--init-alpha", "1.0"), {"sparsity": 0.01}),

@@ -515,3 +515,13 @@ def test_deeps_polyak_target_changes_only_the_aggregation_phase(crossing_runs):
         kept = kept.state_dict()
         assert any(not torch.equal(v, kept[k]) for k, v in moved.state_dict().items())
     assert online.namespace["target_nets"] is None
+
+
+def test_deeps_observed_next_states_change_only_the_aggregation_phase(crossing_runs):
+    online = crossing_runs("deeps")
+    observed = crossing_runs("deeps", "--deeps-next-states", "observed")
+    for tag in ("losses/transition_loss", "losses/policy_loss"):
+        before = [(s, v) for s, v in online.scalars[tag] if s <= SWITCH]
+        assert [(s, v) for s, v in observed.scalars[tag] if s <= SWITCH] == before, tag
+    assert observed.scalars["losses/deeps_loss"] != online.scalars["losses/deeps_loss"]
+    assert observed.summary["args"]["deeps_next_states"] == "observed"

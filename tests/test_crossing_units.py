@@ -861,3 +861,33 @@ def test_crossing_soft_update_is_polyak_averaging():
         torch.testing.assert_close(tp, 0.25 * p + 0.75 * old)
     for p, old in zip(online.parameters(), online_before):
         assert torch.equal(p, old)
+
+
+def test_deeps_observed_next_states_target():
+    """--deeps-next-states observed: W is d(psi(phi(s'_i)), psi(phi(s'_j))) of the observed next
+    states; T is not in the target (changing it leaves the DeePS loss as it is)."""
+    agent, model, mb, perm = model_batch(deeps_ppo_crossing, seed=7)
+    projection = deeps_ppo_crossing.Projection(16, 8)
+    args = (mb, agent, model, projection, 0.99, perm, True)
+    losses = deeps_ppo_crossing.representation_losses(*args, None, True)
+    metric = deeps_ppo_crossing.metric_diagnostics(*args, None, True)
+    h = mb["h"]
+    with torch.no_grad():
+        probs = torch.softmax(agent.actor(h), dim=-1)
+        tv = 0.5 * (probs - probs[perm]).abs().sum(1)
+        next_z = projection(agent.encoder(mb["next_obs"]))
+        target = 0.01 * tv + 0.99 * (next_z - next_z[perm]).abs().mean(1)
+        z = projection(h)
+        learned = (z - z[perm]).abs().mean(1)
+    torch.testing.assert_close(metric["target"], target.mean())
+    torch.testing.assert_close(losses["deeps_loss"], ((learned - target) ** 2).mean())
+    other_model = copy.deepcopy(model)
+    with torch.no_grad():
+        for p in other_model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    other = deeps_ppo_crossing.representation_losses(
+        mb, agent, other_model, projection, 0.99, perm, True, None, True
+    )
+    torch.testing.assert_close(other["deeps_loss"], losses["deeps_loss"])
+    model_target = deeps_ppo_crossing.representation_losses(*args)
+    assert not torch.equal(model_target["deeps_loss"], losses["deeps_loss"])

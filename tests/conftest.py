@@ -232,3 +232,13 @@ def assert_plot_image(png: Path) -> None:
     pixels = image.imread(png)[..., :3]
     colored = pixels.max(axis=-1) - pixels.min(axis=-1) > 0.1
     assert colored.any(axis=0).sum() > width / 2
+
+
+def assert_target_copies_moved(namespace: dict, frozen_target_nets) -> None:
+    """A run's Polyak copies of T and psi (its `target_nets`) differ from its online T and psi,
+    and from the copies of the same run moved at a vanishing rate (their initial weights)."""
+    for moved, name, kept in zip(
+        namespace["target_nets"], ("transition_model", "projection"), frozen_target_nets
+    ):
+        for other in (namespace[name].state_dict(), kept.state_dict()):
+            assert any(not torch.equal(v, other[k]) for k, v in moved.state_dict().items()), name

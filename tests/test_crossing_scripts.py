@@ -23,7 +23,7 @@ from _crossing_helpers import (
     CycleEnv,
     cycle_obs,
 )
-from conftest import Run, read_tensor_tags, run_cli, run_in_process
+from conftest import Run, assert_target_copies_moved, read_tensor_tags, run_cli, run_in_process
 
 import dbc_ppo_crossing
 import deeps_ppo_crossing
@@ -505,15 +505,9 @@ def test_deeps_polyak_target_changes_only_the_aggregation_phase(crossing_runs):
         before = [(s, v) for s, v in online.scalars[tag] if s <= SWITCH]
         assert [(s, v) for s, v in polyak.scalars[tag] if s <= SWITCH] == before, tag
     assert polyak.scalars["losses/deeps_loss"] != online.scalars["losses/deeps_loss"]
-    target_model, target_projection = polyak.namespace["target_nets"]
-    for copy_net, net in ((target_model, "transition_model"), (target_projection, "projection")):
-        live = polyak.namespace[net].state_dict()
-        assert any(not torch.equal(v, live[k]) for k, v in copy_net.state_dict().items()), net
     # A copy moved at a vanishing rate keeps its initial weights: the moved ones left them.
     frozen = crossing_runs("deeps", "--deeps-target-tau", "1e-30").namespace["target_nets"]
-    for moved, kept in zip((target_model, target_projection), frozen):
-        kept = kept.state_dict()
-        assert any(not torch.equal(v, kept[k]) for k, v in moved.state_dict().items())
+    assert_target_copies_moved(polyak.namespace, frozen)
     assert online.namespace["target_nets"] is None
 
 

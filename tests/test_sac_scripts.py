@@ -28,6 +28,7 @@ from conftest import (
     SMOKE,
     TOTAL_STEPS,
     args_docstrings,
+    assert_target_copies_moved,
     help_text,
     read_scalars,
     read_tensor_tags,
@@ -450,15 +451,9 @@ def test_deeps_polyak_target_copies_move_slowly(tiny_runs):
     online = tiny_runs("deeps-projection")
     polyak = tiny_runs("deeps-projection", "--deeps-target-tau", "0.5")
     assert online.namespace["target_nets"] is None
-    target_model, target_projection = polyak.namespace["target_nets"]
-    for copy_net, net in ((target_model, "transition_model"), (target_projection, "projection")):
-        live = polyak.namespace[net].state_dict()
-        assert any(not torch.equal(v, live[k]) for k, v in copy_net.state_dict().items()), net
     # A copy moved at a vanishing rate keeps its initial weights: the moved ones left them.
     frozen = tiny_runs("deeps-projection", "--deeps-target-tau", "1e-30").namespace["target_nets"]
-    for moved, kept in zip((target_model, target_projection), frozen):
-        kept = kept.state_dict()
-        assert any(not torch.equal(v, kept[k]) for k, v in moved.state_dict().items())
+    assert_target_copies_moved(polyak.namespace, frozen)
     assert (
         polyak.summary["metrics"]["final_deeps_loss"]
         != online.summary["metrics"]["final_deeps_loss"]

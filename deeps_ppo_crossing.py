@@ -714,6 +714,7 @@ if __name__ == "__main__":
     # target network), so that shrinking psi does not shrink its own target at once.
     polyak = args.deeps_target_tau < 1.0
     target_nets = (copy.deepcopy(transition_model), copy.deepcopy(projection)) if polyak else None
+    observed_next = args.deeps_next_states == "observed"
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
     optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
     # RAPID: ranking buffer, fed with each finished episode's (observation, action) rows.
@@ -831,17 +832,10 @@ if __name__ == "__main__":
                 # DeePS: forward model always; the DeePS loss once aggregating.
                 batch = {"h": h, "actions": b_actions[mb_inds], "next_obs": b_next_obs[mb_inds]}
                 perm = torch.randperm(len(mb_inds), device=device)
-                repr_losses = representation_losses(
-                    batch,
-                    agent,
-                    transition_model,
-                    projection,
-                    args.gamma,
-                    perm,
-                    aggregating,
-                    target_nets,
-                    args.deeps_next_states == "observed",
-                )
+                # The metric's diagnostics take the losses' arguments.
+                repr_args = (batch, agent, transition_model, projection, args.gamma, perm)
+                repr_args += (aggregating, target_nets, observed_next)
+                repr_losses = representation_losses(*repr_args)
                 terms = {
                     "rl_loss": loss,
                     "transition_loss": args.transition_coef * repr_losses["transition_loss"],
@@ -853,17 +847,7 @@ if __name__ == "__main__":
                 if measure and _epoch == 0 and start == 0:
                     grad_norms = encoder_grad_norms(terms, agent.encoder)
                 if _epoch == args.update_epochs - 1 and start + minibatch_size == batch_size:
-                    metric = metric_diagnostics(
-                        batch,
-                        agent,
-                        transition_model,
-                        projection,
-                        args.gamma,
-                        perm,
-                        aggregating,
-                        target_nets,
-                        args.deeps_next_states == "observed",
-                    )
+                    metric = metric_diagnostics(*repr_args)
                 loss = sum(terms.values())
                 optimizer.zero_grad()
                 loss.backward()

@@ -751,16 +751,9 @@ if __name__ == "__main__":
 
                 # DeePS: representation step, 0.5 * DeePS loss + forward model.
                 perm = torch.randperm(args.batch_size, device=device)
-                repr_losses = representation_losses(
-                    data,
-                    encoder,
-                    transition_model,
-                    projection,
-                    actor,
-                    args.gamma,
-                    perm,
-                    target_nets,
-                )
+                # The metric's diagnostics take the losses' arguments.
+                repr_args = (data, encoder, transition_model, projection, actor, args.gamma, perm)
+                repr_losses = representation_losses(*repr_args, target_nets)
                 repr_terms = {
                     "deeps_loss": args.deeps_coef * repr_losses["deeps_loss"],
                     "transition_loss": args.transition_coef * repr_losses["transition_loss"],
@@ -768,16 +761,7 @@ if __name__ == "__main__":
                 repr_loss = sum(repr_terms.values())
                 if log_now:
                     grad_norms.update(encoder_grad_norms(repr_terms, encoder))
-                    metric = metric_diagnostics(
-                        data,
-                        encoder,
-                        transition_model,
-                        projection,
-                        actor,
-                        args.gamma,
-                        perm,
-                        target_nets,
-                    )
+                    metric = metric_diagnostics(*repr_args, target_nets)
                 encoder_optimizer.zero_grad()
                 model_optimizer.zero_grad()
                 repr_loss.backward()

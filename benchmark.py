@@ -1096,6 +1096,12 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
     plt.close(fig)
 
 
+def known_code(run: dict) -> bool:
+    """Whether the run's summary.json names the clean commit that made it (no "-dirty")."""
+    version = run["summary"].get("code_version")
+    return bool(version) and not version.endswith("-dirty")
+
+
 def format_code_versions(runs: list[dict]) -> str:
     """Which commits produced the runs (summary.json's code_version), so that a table that mixes
     code versions says so."""
@@ -1188,12 +1194,12 @@ def write_report(
             f"error: no finished runs (summary.json) under {Path(root) / experiment}"
             + ("" if total_timesteps is None else f" with __steps{total_timesteps}")
         )
-    # A table rests only on runs whose code is known (summary.json's code_version).
-    runs = [r for r in found if r["summary"].get("code_version")]
-    unversioned = sorted(r["path"].name for r in found if not r["summary"].get("code_version"))
+    # A table rests only on runs whose code is known (a clean code_version in summary.json).
+    runs = [r for r in found if known_code(r)]
+    unversioned = sorted(r["path"].name for r in found if not known_code(r))
     left_out = (
         f"Left out: {len(unversioned)} run{'s' * (len(unversioned) != 1)} whose summary.json "
-        f"records no code version ({', '.join(unversioned)})."
+        f"records no clean code version ({', '.join(unversioned)})."
         if unversioned
         else "Left out: no run (every summary.json records its code version)."
     )
@@ -1359,7 +1365,9 @@ def write_diagnostics_report(
     experiment: str, root: str = "bench_runs", out_dir: str = "results"
 ) -> Path:
     """results/<experiment>-metric.md and .png: the diagnostics of every run that has them."""
-    runs = [r for r in load_runs(experiment, root) if r["summary"].get("diagnostics")]
+    runs = [
+        r for r in load_runs(experiment, root) if r["summary"].get("diagnostics") and known_code(r)
+    ]
     if not runs:
         raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
     out_md = Path(out_dir) / f"{experiment}-metric.md"

@@ -882,17 +882,23 @@ def test_report_leaves_out_runs_without_a_code_version(tmp_path):
     root = tmp_path / "bench" / "crossing"
     unversioned = crossing_summary(0.9, 0.75)
     del unversioned["code_version"]
-    for name, summary in (("ppo__seed1", crossing_summary(0.8, 0.25)), ("ppo__seed2", unversioned)):
+    dirty = {**crossing_summary(0.7, 0.5), "code_version": "abc123-dirty"}
+    runs = (("ppo__seed1", crossing_summary(0.8, 0.25)), ("ppo__seed2", unversioned))
+    for name, summary in (*runs, ("ppo__seed3", dirty)):
         (root / name).mkdir(parents=True)
         (root / name / "summary.json").write_text(json.dumps(summary))
     text = benchmark.write_report(
         "crossing", str(tmp_path / "bench"), str(tmp_path / "out")
     ).read_text()
     assert "| PPO | **0.800 (0.000)** | **0.250 (0.000)** |" in text  # seed 1 alone
-    assert "Left out: 1 run whose summary.json records no code version (ppo__seed2)." in text
+    assert (
+        "Left out: 2 runs whose summary.json records no clean code version (ppo__seed2, ppo__seed3)."
+        in text
+    )
     (root / "ppo__seed1" / "summary.json").write_text(json.dumps(unversioned))
     text = benchmark.write_report(
         "crossing", str(tmp_path / "bench"), str(tmp_path / "out")
     ).read_text()
     assert "No run with a recorded code version" in text and "ppo__seed1, ppo__seed2" in text
+    assert "ppo__seed3" in text
     assert not (tmp_path / "out" / "crossing.png").exists()

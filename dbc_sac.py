@@ -18,10 +18,8 @@ Run:
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import random
 import sys
 import time
 from collections import defaultdict
@@ -35,32 +33,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 import envs
 
 
 @dataclass
-class Args:
+class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (prefix of the run folder)"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch, the envs)"""
-    torch_deterministic: bool = True
-    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
-    cuda: bool = True
-    """use a GPU when one is present"""
-    run_dir: str = "runs"
-    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
-    run_name: str = ""
-    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
-    save_model: bool = False
-    """save the networks' state dicts into the run folder"""
-    progress_bar: bool = True
-    """show a progress bar when stderr is a terminal"""
-    torch_threads: int = 0
-    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
 
     # Environment (SPEC 2.1)
     noise: float = 0.0
@@ -133,50 +113,22 @@ class Args:
     """normalize: phi(s) and T's output are rescaled into the L2 ball of radius 0.5 / (1 - gamma)"""
 
 
-# Flags that must be > 0; check_args adds the range rules of the others.
-POSITIVE_ARGS = (
-    "total_timesteps",
-    "buffer_size",
-    "batch_size",
-    "q_lr",
-    "policy_lr",
-    "alpha_lr",
-    "init_alpha",
-    "feature_dim",
-    "hidden_dim",
-    "eval_frequency",
-    "eval_episodes",
-    "log_frequency",
-    "policy_frequency",
-    "target_network_frequency",
-    "lr_decay",
-    "encoder_lr",
-    "model_lr",
-    "transition_hidden_dim",
-)
-
-
 def check_args(args: Args) -> list[str]:
-    """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
+    """Every invalid value in ``args``, as messages that name the flag and its allowed range:
+    the rules below, and > 0 for every other numeric flag."""
     rules = {
-        "torch_threads": (lambda v: v >= 0, "be >= 0"),
         "sparsity": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
         "noise": (lambda v: 0.0 <= v < math.inf, "be a finite number >= 0"),
-        "noise_dims": (lambda v: v >= 0, "be >= 0"),
-        "learning_starts": (lambda v: v >= 0, "be >= 0"),
+        "noise_dims": envs.NON_NEGATIVE,
+        "learning_starts": envs.NON_NEGATIVE,
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
-        "tau": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
-        "bisim_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "transition_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "intrinsic_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "intrinsic_cap": (lambda v: v >= 0.0, "be >= 0"),
-        **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
+        "tau": envs.UNIT_INTERVAL,
+        "bisim_coef": envs.NON_NEGATIVE,
+        "transition_coef": envs.NON_NEGATIVE,
+        "intrinsic_coef": envs.NON_NEGATIVE,
+        "intrinsic_cap": envs.NON_NEGATIVE,
     }
-    return [
-        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
-        for name, (is_valid, allowed) in rules.items()
-        if not is_valid(getattr(args, name))
-    ]
+    return envs.invalid_flags(args, rules)
 
 
 def make_env(args: Args, evaluation: bool = False) -> gym.Env:
@@ -436,20 +388,16 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = self.rng.integers(0, self.size, size=batch_size)
-        fields = {
-            "obs": self.obs,
-            "next_obs": self.next_obs,
-            "actions": self.actions,
-            "rewards": self.rewards,
-            "dones": self.dones,
-        }
-        return {k: torch.as_tensor(v[idx], device=self.device) for k, v in fields.items()}
+        names = ("obs", "next_obs", "actions", "rewards", "dones")
+        return {k: torch.as_tensor(getattr(self, k)[idx], device=self.device) for k in names}
 
 
 def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
     """Polyak averaging: target <- tau * online + (1 - tau) * target."""
     with torch.no_grad():
-        torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), tau)
+        targets = list(target_net.parameters())
+        if targets:  # a module without parameters (nn.Identity) has nothing to move
+            torch._foreach_lerp_(targets, list(net.parameters()), tau)
 
 
 def critic_losses(
@@ -516,17 +464,6 @@ def actor_and_alpha_losses(
     return actor_loss, alpha_loss
 
 
-def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
-    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
-    values = {name: float(value.detach()) for name, value in losses.items()}
-    for name, value in values.items():
-        if not math.isfinite(value):
-            raise FloatingPointError(
-                f"loss '{name}' became {value} at step {global_step}; stopping the run"
-            )
-    return values
-
-
 @torch.no_grad()
 def evaluate(
     encoder: Encoder, actor: Actor, eval_envs: gym.vector.VectorEnv, seed: int, device
@@ -543,33 +480,13 @@ def evaluate(
     return returns
 
 
-def make_run_dir(args: Args) -> tuple[str, str]:
-    run_name = (
-        args.run_name or f"{envs.CARTPOLE_ID}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    return run_name, os.path.join(args.run_dir, run_name)
-
-
 if __name__ == "__main__":
     args = tyro.cli(Args)
     if errors := check_args(args):
         sys.exit("error: " + "; ".join(errors))
-    run_name, run_path = make_run_dir(args)
-    writer = SummaryWriter(run_path)
+    # The run folder and writer; python, numpy and torch seeded (SPEC 1); threads; device.
+    run_name, run_path, writer, device = envs.start_run(args, envs.CARTPOLE_ID)
     code_version = envs.code_version()  # the commit that runs, kept in summary.json
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
-    )
-
-    # Seeding (SPEC 1): python, numpy, torch, the envs and the action space.
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
-    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     env = make_env(args)
     eval_envs = gym.vector.SyncVectorEnv(
@@ -614,22 +531,12 @@ if __name__ == "__main__":
 
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
     start_time, eval_time = time.time(), 0.0
-    num_updates, eval_count, last_eval, eval_history, episode_intrinsic = (
-        0,
-        0,
-        float("nan"),
-        [],
-        0.0,
-    )
+    num_updates, eval_count, last_eval, eval_history = 0, 0, float("nan"), []
+    episode_intrinsic = 0.0  # the intrinsic reward summed over the current episode
     logged: dict[str, float] = {}
     diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
-    progress = tqdm(
-        total=args.total_timesteps,
-        disable=None if args.progress_bar else True,
-        dynamic_ncols=True,
-        desc=run_name[:40],
-    )
+    progress = envs.progress_bar(args, args.total_timesteps, run_name)
 
     obs, _ = env.reset(seed=args.seed)
     for global_step in range(1, args.total_timesteps + 1):
@@ -750,7 +657,7 @@ if __name__ == "__main__":
                     if args.autotune:
                         losses["alpha_loss"] = alpha_loss
                     losses.update(repr_losses)
-                    logged = check_finite(losses, global_step)
+                    logged = envs.check_finite(losses, global_step)
                     for name, value in logged.items():
                         writer.add_scalar(f"losses/{name}", value, global_step)
                     for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
@@ -768,13 +675,8 @@ if __name__ == "__main__":
 
         if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
             eval_start = time.time()
-            eval_returns = evaluate(
-                encoder,
-                actor,
-                eval_envs,
-                envs.eval_seed(args.seed, eval_count, args.eval_episodes),
-                device,
-            )
+            eval_seed = envs.eval_seed(args.seed, eval_count, args.eval_episodes)
+            eval_returns = evaluate(encoder, actor, eval_envs, eval_seed, device)
             eval_count += 1
             eval_time += time.time() - eval_start
             last_eval = float(eval_returns.mean())
@@ -793,17 +695,9 @@ if __name__ == "__main__":
     progress.close()
     wall_time = time.time() - start_time
     if args.save_model:
-        torch.save(
-            {
-                "encoder": encoder.state_dict(),
-                "qf1": qf1.state_dict(),
-                "qf2": qf2.state_dict(),
-                "actor": actor.state_dict(),
-                "transition_model": transition_model.state_dict(),
-                "reward_decoder": reward_decoder.state_dict(),
-            },
-            os.path.join(run_path, "model.pt"),
-        )
+        nets = {"encoder": encoder, "qf1": qf1, "qf2": qf2, "actor": actor}
+        nets.update(transition_model=transition_model, reward_decoder=reward_decoder)
+        torch.save({k: m.state_dict() for k, m in nets.items()}, os.path.join(run_path, "model.pt"))
     summary = {
         "args": asdict(args),
         "code_version": code_version,
@@ -821,10 +715,7 @@ if __name__ == "__main__":
         "eval_time": eval_time,
         "train_sps": args.total_timesteps / (wall_time - eval_time),
     }
-    # written whole, then renamed: a run killed here leaves no partial summary.json
-    with open(os.path.join(run_path, "summary.json.tmp"), "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(os.path.join(run_path, "summary.json.tmp"), os.path.join(run_path, "summary.json"))
+    envs.write_summary(run_path, summary)
     env.close()
     eval_envs.close()
     writer.close()

@@ -6,19 +6,30 @@
   rewards (paper, "Noisy cartpole with randomized rewards"). Importing this module registers it.
 * MiniGrid simple crossing (``MiniGrid-SimpleCrossingS9N1-v0``) with the paper's 10 training and
   3 unseen test layouts, and the flattened 147-value egocentric observation used by RAPID.
+
+It also holds the scripts' run plumbing (common flags, flag checks, seeding, the writer, the
+progress bar, summary.json), so that each script shows only its algorithm.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import random
 import subprocess
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid ids with gymnasium)
 import numpy as np
+import torch
 from gymnasium import spaces
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 # ---------------------------------------------------------------------------------------------
 # 2.1 Noisy sparse cart-pole
@@ -260,8 +271,104 @@ def eval_seed(run_seed: int, eval_index: int, episodes: int, stream: int = 0) ->
 
 
 # ---------------------------------------------------------------------------------------------
-# Provenance of a run
+# Run plumbing shared by the scripts
 # ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunArgs:
+    """The flags every script has; each script's Args extends it (CleanRL's common fields)."""
+
+    exp_name: str = "run"
+    """the name of this experiment (prefix of the run folder)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the envs)"""
+    torch_deterministic: bool = True
+    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
+    cuda: bool = True
+    """use a GPU when one is present"""
+    run_dir: str = "runs"
+    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
+    run_name: str = ""
+    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
+    save_model: bool = False
+    """save the networks' state dicts into the run folder"""
+    progress_bar: bool = True
+    """show a progress bar when stderr is a terminal"""
+    torch_threads: int = 0
+    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
+
+
+Rule = tuple[Callable[[Any], bool], str]  # (is_valid, what a valid value must do)
+POSITIVE: Rule = (lambda v: v > 0, "be > 0")
+NON_NEGATIVE: Rule = (lambda v: v >= 0, "be >= 0")
+UNIT_INTERVAL: Rule = (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]")
+
+
+def invalid_flags(args: RunArgs, rules: dict[str, Rule]) -> list[str]:
+    """A message naming the flag and its allowed range for each value of ``args`` that breaks
+    its rule. A script's numeric flag without a rule must be > 0; --torch-threads >= 0."""
+    common = {f.name for f in fields(RunArgs)}
+    numeric = [
+        f.name
+        for f in fields(args)
+        if f.name not in common and type(getattr(args, f.name)) in (int, float)
+    ]
+    rules = {"torch_threads": NON_NEGATIVE, **dict.fromkeys(numeric, POSITIVE), **rules}
+    return [
+        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
+        for name, (is_valid, allowed) in rules.items()
+        if not is_valid(getattr(args, name))
+    ]
+
+
+def start_run(args: RunArgs, env_id: str) -> tuple[str, str, SummaryWriter, torch.device]:
+    """Names the run, opens its TensorBoard writer (the flags as a text table), seeds python,
+    numpy and torch (SPEC 1), sets torch's threads and picks the device."""
+    run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    writer = SummaryWriter(run_path)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
+    )
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    return run_name, run_path, writer, device
+
+
+def progress_bar(args: RunArgs, total: int, run_name: str) -> tqdm:
+    """A progress bar over `total` steps, shown when stderr is a terminal (and --progress-bar)."""
+    return tqdm(
+        total=total,
+        disable=None if args.progress_bar else True,
+        dynamic_ncols=True,
+        desc=run_name[:40],
+    )
+
+
+def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
+    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
+    values = {name: float(value.detach()) for name, value in losses.items()}
+    for name, value in values.items():
+        if not math.isfinite(value):
+            raise FloatingPointError(
+                f"loss '{name}' became {value} at step {global_step}; stopping the run"
+            )
+    return values
+
+
+def write_summary(run_path: str, summary: dict) -> None:
+    """summary.json, written whole and then renamed: a run killed here leaves no partial file."""
+    path = os.path.join(run_path, "summary.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(path + ".tmp", path)
 
 
 def code_version() -> str | None:

@@ -15,10 +15,8 @@ Run:
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import random
 import sys
 import time
 from collections import deque
@@ -31,32 +29,14 @@ import torch
 import torch.nn as nn
 import torch.optim as optim
 import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 import envs
 
 
 @dataclass
-class Args:
+class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (prefix of the run folder)"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch, the envs)"""
-    torch_deterministic: bool = True
-    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
-    cuda: bool = True
-    """use a GPU when one is present"""
-    run_dir: str = "runs"
-    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
-    run_name: str = ""
-    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
-    save_model: bool = False
-    """save the networks' state dicts into the run folder"""
-    progress_bar: bool = True
-    """show a progress bar when stderr is a terminal"""
-    torch_threads: int = 0
-    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
 
     # Algorithm (SPEC 6)
     total_timesteps: int = 1_500_000
@@ -115,46 +95,21 @@ class Args:
     """rows drawn uniformly with replacement from the ranking buffer per imitation step"""
 
 
-# Flags that must be > 0; check_args adds the range rules of the others.
-POSITIVE_ARGS = (
-    "total_timesteps",
-    "learning_rate",
-    "num_envs",
-    "num_steps",
-    "num_minibatches",
-    "update_epochs",
-    "feature_dim",
-    "train_return_window",
-    "eval_frequency",
-    "eval_episodes",
-    "unseen_eval_frequency",
-    "unseen_eval_episodes",
-    "ranking_buffer_size",
-    "imitation_batch_size",
-)
-
-
 def check_args(args: Args) -> list[str]:
-    """Every invalid value in ``args``, as messages that name the flag and its allowed range."""
+    """Every invalid value in ``args``, as messages that name the flag and its allowed range:
+    the rules below, and > 0 for every other numeric flag."""
     rules = {
-        "torch_threads": (lambda v: v >= 0, "be >= 0"),
-        "gamma": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
-        "gae_lambda": (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]"),
-        "clip_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "ent_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "vf_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "max_grad_norm": (lambda v: v > 0.0, "be > 0"),
-        "imitation_steps": (lambda v: v >= 0, "be >= 0"),
-        "return_score_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "local_score_coef": (lambda v: v >= 0.0, "be >= 0"),
-        "global_score_coef": (lambda v: v >= 0.0, "be >= 0"),
-        **{name: (lambda v: v > 0, "be > 0") for name in POSITIVE_ARGS},
+        "gamma": envs.UNIT_INTERVAL,
+        "gae_lambda": envs.UNIT_INTERVAL,
+        "clip_coef": envs.NON_NEGATIVE,
+        "ent_coef": envs.NON_NEGATIVE,
+        "vf_coef": envs.NON_NEGATIVE,
+        "imitation_steps": envs.NON_NEGATIVE,
+        "return_score_coef": envs.NON_NEGATIVE,
+        "local_score_coef": envs.NON_NEGATIVE,
+        "global_score_coef": envs.NON_NEGATIVE,
     }
-    errors = [
-        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
-        for name, (is_valid, allowed) in rules.items()
-        if not is_valid(getattr(args, name))
-    ]
+    errors = envs.invalid_flags(args, rules)
     if not errors and (args.num_envs * args.num_steps) % args.num_minibatches != 0:
         errors.append("--num-minibatches must divide --num-envs x --num-steps")
     return errors
@@ -444,17 +399,6 @@ def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     return norm
 
 
-def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
-    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
-    values = {name: float(value.detach()) for name, value in losses.items()}
-    for name, value in values.items():
-        if not math.isfinite(value):
-            raise FloatingPointError(
-                f"loss '{name}' became {value} at step {global_step}; stopping the run"
-            )
-    return values
-
-
 if __name__ == "__main__":
     args = tyro.cli(Args)
     if errors := check_args(args):
@@ -462,25 +406,9 @@ if __name__ == "__main__":
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = math.ceil(args.total_timesteps / batch_size)
-    run_name = (
-        args.run_name or f"{envs.CROSSING_ID}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    )
-    run_path = os.path.join(args.run_dir, run_name)
-    writer = SummaryWriter(run_path)
+    # The run folder and writer; python, numpy and torch seeded (SPEC 1); threads; device.
+    run_name, run_path, writer, device = envs.start_run(args, envs.CROSSING_ID)
     code_version = envs.code_version()  # the commit that runs, kept in summary.json
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
-    )
-
-    # Seeding (SPEC 1): python, numpy, torch, the envs and the action space.
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
-    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
     test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
@@ -514,12 +442,7 @@ if __name__ == "__main__":
     train_returns: deque[float] = deque(maxlen=args.train_return_window)
     eval_history, train_history, logged = [], [], {}
     start_time, eval_time = time.time(), 0.0
-    progress = tqdm(
-        total=num_iterations * batch_size,
-        disable=None if args.progress_bar else True,
-        dynamic_ncols=True,
-        desc=run_name[:40],
-    )
+    progress = envs.progress_bar(args, num_iterations * batch_size, run_name)
     next_obs, _ = train_envs.reset(seed=args.seed)
 
     for iteration in range(1, num_iterations + 1):
@@ -618,7 +541,7 @@ if __name__ == "__main__":
         losses = {**ppo_stats}
         if finished_episodes and args.imitation_steps:
             losses["imitation_loss"] = il_loss
-        logged = check_finite(losses, global_step)
+        logged = envs.check_finite(losses, global_step)
         for name, value in logged.items():
             writer.add_scalar(f"losses/{name}", value, global_step)
         writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
@@ -697,10 +620,7 @@ if __name__ == "__main__":
         "unseen_eval_time": unseen_time,
         "train_sps": global_step / (wall_time - eval_time - unseen_time),
     }
-    # written whole, then renamed: a run killed here leaves no partial summary.json
-    with open(os.path.join(run_path, "summary.json.tmp"), "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(os.path.join(run_path, "summary.json.tmp"), os.path.join(run_path, "summary.json"))
+    envs.write_summary(run_path, summary)
     train_envs.close()
     eval_envs.close()
     unseen_envs.close()

@@ -80,16 +80,6 @@ def test_check_args_minibatches_must_divide_the_batch(module):
     assert errors == ["--num-minibatches must divide --num-envs x --num-steps"]
 
 
-@by_name(PPO_MODULES)
-def test_check_finite_names_the_loss(module):
-    values = module.check_finite({"value_loss": torch.tensor(0.5)}, 7)
-    assert values == {"value_loss": 0.5}
-    with pytest.raises(FloatingPointError, match="'policy_loss' became nan at step 7"):
-        module.check_finite(
-            {"value_loss": torch.tensor(0.5), "policy_loss": torch.tensor(float("nan"))}, 7
-        )
-
-
 # ---------------------------------------------------------------------------------------------
 # Vector envs (SPEC 2.2, STYLE: same-step autoreset, no phantom step) and evaluation
 # ---------------------------------------------------------------------------------------------

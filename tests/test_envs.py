@@ -583,3 +583,44 @@ def test_eval_seeds_are_disjoint_across_runs_evaluations_and_streams():
         envs.eval_seed(1000, 0, 10)
     with pytest.raises(ValueError, match="100,000"):
         envs.eval_seed(1, 400, 320)
+
+
+# ---------------------------------------------------------------------------------------------
+# Run plumbing shared by the scripts
+# ---------------------------------------------------------------------------------------------
+
+
+def test_check_finite_names_the_loss():
+    import torch
+
+    assert envs.check_finite({"value_loss": torch.tensor(0.5)}, 7) == {"value_loss": 0.5}
+    with pytest.raises(FloatingPointError, match="'policy_loss' became nan at step 7"):
+        envs.check_finite(
+            {"value_loss": torch.tensor(0.5), "policy_loss": torch.tensor(float("nan"))}, 7
+        )
+
+
+def test_invalid_flags_names_each_bad_flag_and_checks_torch_threads():
+    args = envs.RunArgs(seed=-3, torch_threads=-1)
+    errors = envs.invalid_flags(args, {"seed": envs.POSITIVE, "cuda": envs.UNIT_INTERVAL})
+    assert errors == ["--torch-threads must be >= 0, got -1", "--seed must be > 0, got -3"]
+    assert envs.invalid_flags(envs.RunArgs(), {"seed": envs.POSITIVE}) == []
+
+
+def test_start_run_seeds_torch_and_numpy_and_names_the_run(tmp_path):
+    import torch
+
+    args = envs.RunArgs(seed=5, run_dir=str(tmp_path), torch_threads=1)
+    name, path, writer, device = envs.start_run(args, "Env-v0")
+    first = (torch.rand(3), np.random.rand(3))
+    writer.close()
+    assert name.startswith("Env-v0__run__5__") and path == str(tmp_path / name)
+    assert device.type in ("cpu", "cuda") and torch.get_num_threads() == 1
+    envs.start_run(envs.RunArgs(seed=5, run_dir=str(tmp_path), run_name="b"), "Env-v0")[2].close()
+    assert torch.equal(torch.rand(3), first[0]) and np.array_equal(np.random.rand(3), first[1])
+
+
+def test_write_summary_leaves_one_whole_file(tmp_path):
+    envs.write_summary(str(tmp_path), {"metrics": {"x": 1.5}})
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
+    assert "1.5" in (tmp_path / "summary.json").read_text()

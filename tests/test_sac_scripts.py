@@ -445,6 +445,23 @@ def test_progress_bar_counts_the_initial_updates(script, tmp_path, monkeypatch):
         assert f"initial updates {done}/200" in shown, done
 
 
+@pytest.mark.parametrize("config", ["deeps-none", "deeps-normalize-ir"])
+def test_deeps_polyak_target_without_projection(tiny_runs, config):
+    """Without a projection (psi = nn.Identity, no parameters) --deeps-target-tau < 1 still runs:
+    the copy of T moves, and the loss differs from the online form's."""
+    polyak = tiny_runs(config, "--deeps-target-tau", "0.5")
+    frozen = tiny_runs(config, "--deeps-target-tau", "1e-30").namespace["target_nets"]
+    moved = [
+        not torch.equal(p, q)
+        for p, q in zip(polyak.namespace["target_nets"][0].parameters(), frozen[0].parameters())
+    ]
+    assert all(moved)
+    assert (
+        polyak.summary["metrics"]["final_deeps_loss"]
+        != (tiny_runs(config).summary["metrics"]["final_deeps_loss"])
+    )
+
+
 def test_deeps_polyak_target_copies_move_slowly(tiny_runs):
     """--deeps-target-tau < 1: the copies of T and psi are built, moved with the critic's
     targets (neither frozen nor equal to the online networks), and change the DeePS loss."""

@@ -29,6 +29,7 @@ import json
 import os
 import shlex
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -230,22 +231,79 @@ def run_job(job: Job, cwd: str, threads: int = 1) -> int:
             return 127
 
 
+def lock_path(job: Job) -> Path:
+    return job.log_path.with_suffix(".lock")
+
+
+def lock_is_held(path: Path) -> bool:
+    """Whether the lock file names a live process: on another host it is taken as live, on this
+    one the process must exist (a lock left by a killed sweep is stale)."""
+    try:
+        host, pid = path.read_text().split()
+    except (OSError, ValueError):
+        return False
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
+def claim(job: Job) -> bool:
+    """Takes the run's lock file (`<logs>/<run>.lock`, host and pid) so that two `run` processes
+    never start the same run at once; a stale lock is taken over. False: another holds it."""
+    path = lock_path(job)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if lock_is_held(path):
+                return False
+            path.unlink(missing_ok=True)
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{socket.gethostname()} {os.getpid()}\n")
+        return True
+    return False
+
+
+def run_claimed(job: Job, cwd: str) -> Optional[int]:
+    """run_job under the run's lock; None if another `run` process holds it."""
+    if not claim(job):
+        return None
+    try:
+        return run_job(job, cwd)
+    finally:
+        lock_path(job).unlink(missing_ok=True)
+
+
 def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
-    """Runs the jobs without a summary.json on `workers` processes; one failure stops nothing."""
+    """Runs the jobs without a summary.json on `workers` processes; one failure stops nothing.
+    A run that another `run` process is running (its lock is held) is left to it."""
     todo = [job for job in jobs if not (job.run_path / "summary.json").exists()]
-    result = {"skipped": [j for j in jobs if j not in todo], "done": [], "failed": []}
+    result = {"skipped": [j for j in jobs if j not in todo], "done": [], "failed": [], "busy": []}
     print(
         f"{len(jobs)} runs in the grid, {len(result['skipped'])} already finished, {len(todo)} to run"
     )
     with ThreadPoolExecutor(max_workers=workers) as pool, tqdm(total=len(todo), desc="runs") as bar:
-        futures = {pool.submit(run_job, job, cwd): job for job in todo}
+        futures = {pool.submit(run_claimed, job, cwd): job for job in todo}
         for future in as_completed(futures):
             job = futures[future]
             code = future.result()
-            ok = code == 0 and (job.run_path / "summary.json").exists()
-            result["done" if ok else "failed"].append((job, code))
+            if code is None:
+                result["busy"].append(job)
+            else:
+                ok = code == 0 and (job.run_path / "summary.json").exists()
+                result["done" if ok else "failed"].append((job, code))
             bar.update(1)
             bar.set_postfix(failed=len(result["failed"]))
+    for job in result["busy"]:
+        print(f"running in another process (lock {lock_path(job)}): {job.name}")
     for job, code in result["failed"]:
         print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
     return result

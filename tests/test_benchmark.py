@@ -8,8 +8,10 @@ from __future__ import annotations
 import importlib
 import itertools
 import json
+import os
 import shlex
 import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -420,6 +422,34 @@ def test_run_grid_resumes(tmp_path, capsys):
     again = run_grid(jobs, workers=2, cwd=str(tmp_path))
     assert again["skipped"] == jobs and again["done"] == [] and again["failed"] == []
     assert calls(tmp_path) == ["a", "c"]  # nothing ran the second time
+
+
+def test_run_grid_leaves_a_locked_run_to_its_process_and_takes_over_a_stale_lock(tmp_path, capsys):
+    """Two sweeps over one grid never start the same run: a lock naming a live process (this
+    test's) is left alone; one naming an ended process is taken over, and released after."""
+    import socket
+
+    busy, stale, free = (fake_job(tmp_path, name) for name in ("busy", "stale", "free"))
+    for job, pid in ((busy, os.getpid()), (stale, ended_pid())):
+        benchmark.lock_path(job).parent.mkdir(parents=True, exist_ok=True)
+        benchmark.lock_path(job).write_text(f"{socket.gethostname()} {pid}\n")
+    result = run_grid([busy, stale, free], workers=1, cwd=str(tmp_path))
+    assert result["busy"] == [busy]
+    assert names(result["done"]) == {("stale", 0), ("free", 0)}
+    assert calls(tmp_path) == ["free", "stale"]
+    assert benchmark.lock_path(busy).exists()  # not ours to remove
+    assert not benchmark.lock_path(stale).exists() and not benchmark.lock_path(free).exists()
+    assert "running in another process" in capsys.readouterr().out
+    # A lock from another host cannot be checked: it is taken as live.
+    benchmark.lock_path(free).write_text("some-other-host 1\n")
+    assert not benchmark.claim(free)
+
+
+def ended_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    child = subprocess.Popen([sys.executable, "-c", ""])
+    child.wait()
+    return child.pid
 
 
 def test_a_failed_run_is_reported_and_the_others_finish(tmp_path, capsys):

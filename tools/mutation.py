@@ -171,13 +171,13 @@ SAC_RULES = [
     # SAC: targets, schedules, optimizers
     (
         "polyak-one-minus-tau",
-        "list(target_net.parameters()), list(net.parameters()), tau)",
-        "list(target_net.parameters()), list(net.parameters()), 1 - tau)",
+        "torch._foreach_lerp_(targets, list(net.parameters()), tau)",
+        "torch._foreach_lerp_(targets, list(net.parameters()), 1 - tau)",
     ),
     (
         "polyak-moves-online",
-        "list(target_net.parameters()), list(net.parameters()), tau)",
-        "list(net.parameters()), list(target_net.parameters()), tau)",
+        "torch._foreach_lerp_(targets, list(net.parameters()), tau)",
+        "torch._foreach_lerp_(list(net.parameters()), targets, tau)",
     ),
     (
         "polyak-skips-encoder",

@@ -24,10 +24,13 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import gymnasium as gym
-import minigrid  # noqa: F401  (registers the MiniGrid ids with gymnasium)
+import minigrid  # registers the MiniGrid ids with gymnasium
+import minigrid.envs
 import numpy as np
 import torch
 from gymnasium import spaces
+from minigrid.core.constants import OBJECT_TO_IDX
+from minigrid.core.world_object import Wall
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -225,6 +228,68 @@ class LayoutSampler(gym.Wrapper):
         return obs, info
 
 
+class CrossingEnv(minigrid.envs.CrossingEnv):
+    """MiniGrid's crossing env with the agent's 7x7 view computed in numpy: the same observations.
+
+    MiniGridEnv.gen_obs builds the view cell by cell out of Python objects (a slice of the grid,
+    up to four rotations, occlusion, encoding), about 90% of a step's time. Here the grid's
+    encoding, fixed within an episode (walls and the goal never change, nothing is carried),
+    is computed once per reset, and each step cuts, rotates and occludes its window with
+    MiniGrid's rules. A grid with other objects falls back to MiniGrid's own gen_obs.
+    tests/test_envs.py checks the two against each other at every step of random episodes.
+    """
+
+    SEE_THROUGH = (OBJECT_TO_IDX["empty"], OBJECT_TO_IDX["goal"])  # objects gen_obs can reproduce
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._padded_codes, self._coded_grid = None, None  # the new episode's grid is encoded anew
+        return super().reset(seed=seed, options=options)
+
+    def gen_obs(self):
+        if self._coded_grid is not self.grid:
+            codes = self.grid.encode()  # (width, height, 3), indexed [x, y]
+            objects = set(np.unique(codes[..., 0])) - {OBJECT_TO_IDX["wall"]}
+            pad = self.agent_view_size
+            wall = np.array(Wall().encode(), dtype=np.uint8)
+            padded = np.broadcast_to(wall, (codes.shape[0] + 2 * pad, codes.shape[1] + 2 * pad, 3))
+            self._padded_codes = padded.copy()
+            self._padded_codes[pad:-pad, pad:-pad] = codes  # outside the grid: walls, as in slice
+            self._coded_grid = self.grid
+            self._reproducible = objects <= set(self.SEE_THROUGH)
+        if not self._reproducible or self.carrying is not None or self.see_through_walls:
+            return super().gen_obs()
+        size = self.agent_view_size
+        top_x, top_y, _, _ = self.get_view_exts()
+        view = self._padded_codes[top_x + size : top_x + 2 * size, top_y + size : top_y + 2 * size]
+        for _ in range(self.agent_dir + 1):  # Grid.rotate_left: new[a, b] = old[w - 1 - b, a]
+            view = view[::-1].transpose(1, 0, 2)
+        opaque = (view[..., 0] == OBJECT_TO_IDX["wall"]).tolist()
+        # Grid.process_vis: from the agent's cell, row by row away from it, light spreads to
+        # the neighbours of each visible cell that is not a wall.
+        visible = [[False] * size for _ in range(size)]
+        visible[size // 2][size - 1] = True
+        for j in reversed(range(size)):
+            for i in range(size - 1):
+                if visible[i][j] and not opaque[i][j]:
+                    visible[i + 1][j] = True
+                    if j > 0:
+                        visible[i + 1][j - 1] = visible[i][j - 1] = True
+            for i in reversed(range(1, size)):
+                if visible[i][j] and not opaque[i][j]:
+                    visible[i - 1][j] = True
+                    if j > 0:
+                        visible[i - 1][j - 1] = visible[i][j - 1] = True
+        image = np.where(np.array(visible)[..., None], view, 0).astype(np.uint8)
+        image[size // 2, size - 1] = (OBJECT_TO_IDX["empty"], 0, 0)  # the agent's own cell
+        return {"image": image, "direction": self.agent_dir, "mission": self.mission}
+
+
+FAST_CROSSING_ID = "DeePS-SimpleCrossingS9N1-v0"  # CROSSING_ID with the numpy view
+gym.register(
+    id=FAST_CROSSING_ID, entry_point=CrossingEnv, kwargs=dict(gym.spec(CROSSING_ID).kwargs)
+)
+
+
 def make_crossing(layouts: Sequence[int] = TRAIN_LAYOUTS) -> gym.Env:
     """Simple crossing on the given layout seeds, flat 147-value observation, 324-step limit.
 
@@ -233,7 +298,7 @@ def make_crossing(layouts: Sequence[int] = TRAIN_LAYOUTS) -> gym.Env:
     layouts = tuple(layouts)
     if len(layouts) == 0:
         raise ValueError("layouts must name at least one layout seed, got an empty set")
-    env = gym.make(CROSSING_ID)
+    env = gym.make(FAST_CROSSING_ID)
     env = FlatImageObservation(env)
     return LayoutSampler(env, layouts)
 

@@ -13,6 +13,7 @@ import minigrid  # noqa: F401  (registers MiniGrid ids; see test_make_crossing_w
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from minigrid.minigrid_env import MiniGridEnv
 
 import envs
 
@@ -449,6 +450,49 @@ def test_make_crossing_without_minigrid_import():
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.strip() == "(147,)"
+
+
+def minigrid_view(env: gym.Env) -> np.ndarray:
+    """MiniGrid's own gen_obs on the env's current state, flattened as the scripts see it."""
+    return MiniGridEnv.gen_obs(env.unwrapped)["image"].reshape(-1).astype(np.float32)
+
+
+def test_numpy_view_equals_minigrids_at_every_step():
+    """envs.CrossingEnv's numpy view against MiniGrid's gen_obs: every step (turns in all four
+    directions, walls cut at the grid's edge, episode ends) of random episodes on all 42 layouts,
+    and the reset observations."""
+    checked = 0
+    for layout in (*envs.TRAIN_LAYOUTS, *envs.ALL_UNSEEN_LAYOUTS):
+        env = envs.make_crossing([layout])
+        rng = np.random.default_rng(layout)
+        obs, _ = env.reset(seed=layout)
+        directions = set()
+        for _ in range(150):
+            assert np.array_equal(obs, minigrid_view(env)), layout
+            checked += 1
+            directions.add(env.unwrapped.agent_dir)
+            obs, _, terminated, truncated, _ = env.step(int(rng.integers(3)))  # left/right/forward
+            if terminated or truncated:
+                assert np.array_equal(obs, minigrid_view(env)), layout
+                obs, _ = env.reset()
+        assert directions == {0, 1, 2, 3}, layout
+    assert checked == 42 * 150
+
+
+def test_numpy_view_falls_back_to_minigrid_for_other_objects():
+    """A grid holding an object the numpy view does not model (a closed door hides what is behind
+    it) is encoded by MiniGrid's own gen_obs."""
+    from minigrid.core.world_object import Door
+
+    env = envs.make_crossing([0])
+    env.reset(seed=0)
+    base = env.unwrapped
+    x, y = base.front_pos
+    base.grid.set(x, y, Door("red", is_open=False))
+    base._coded_grid = None  # the grid changed in place
+    assert not np.array_equal(base.gen_obs()["image"], np.zeros((7, 7, 3)))
+    assert np.array_equal(base.gen_obs()["image"], MiniGridEnv.gen_obs(base)["image"])
+    assert not base._reproducible
 
 
 def test_layout_constants():

@@ -25,6 +25,7 @@ bands) and `results/<experiment>_profile.png` (performance profiles).
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shlex
@@ -213,9 +214,9 @@ def build_grid(
     return jobs
 
 
-def run_job(job: Job, cwd: str, threads: int = 1) -> int:
+def run_job(job: Job, cwd: str, threads: int = 1, keep_open: tuple[int, ...] = ()) -> int:
     """Runs one job with `threads` torch threads, its output into its log file; returns the exit
-    code.
+    code. `keep_open`: file descriptors the job's process inherits (the run's lock).
 
     A command that cannot start returns 127 with the reason in its log (the sweep goes on).
     """
@@ -224,7 +225,12 @@ def run_job(job: Job, cwd: str, threads: int = 1) -> int:
     with open(job.log_path, "w") as log:
         try:
             return subprocess.run(
-                job.command, cwd=cwd, env=env, stdout=log, stderr=subprocess.STDOUT
+                job.command,
+                cwd=cwd,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                pass_fds=keep_open,
             ).returncode
         except OSError as error:
             log.write(f"could not start {job.command[:2]}: {error}\n")
@@ -235,56 +241,42 @@ def lock_path(job: Job) -> Path:
     return job.log_path.with_suffix(".lock")
 
 
-def lock_is_held(path: Path) -> bool:
-    """Whether the lock file names a live process: on another host it is taken as live, on this
-    one the process must exist (a lock left by a killed sweep is stale)."""
-    try:
-        host, pid = path.read_text().split()
-    except (OSError, ValueError):
-        return False
-    if host != socket.gethostname():
-        return True
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass
-    return True
-
-
-def claim(job: Job) -> bool:
-    """Takes the run's lock file (`<logs>/<run>.lock`, host and pid) so that two `run` processes
-    never start the same run at once; a stale lock is taken over. False: another holds it."""
+def claim(job: Job) -> Optional[int]:
+    """Takes the run's lock (an exclusive flock on `<logs>/<run>.lock`) so that two `run`
+    processes never run the same run at once; returns its file descriptor, or None if another
+    process holds it. The kernel drops the lock when every holder has exited, so a killed sweep
+    leaves no stale lock; the run's own process inherits it and holds it to its end."""
     path = lock_path(job)
     path.parent.mkdir(parents=True, exist_ok=True)
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if lock_is_held(path):
-                return False
-            path.unlink(missing_ok=True)
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{socket.gethostname()} {os.getpid()}\n")
-        return True
-    return False
+    fd = os.open(path, os.O_CREAT | os.O_WRONLY, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    os.ftruncate(fd, 0)
+    os.write(fd, f"{socket.gethostname()} {os.getpid()}\n".encode())  # who holds it, for people
+    return fd
 
 
 def run_claimed(job: Job, cwd: str) -> Optional[int]:
-    """run_job under the run's lock; None if another `run` process holds it."""
-    if not claim(job):
+    """run_job under the run's lock. None: another `run` process holds the lock, or finished
+    the run after this sweep listed it (its summary.json exists now)."""
+    fd = claim(job)
+    if fd is None:
         return None
     try:
-        return run_job(job, cwd)
+        if (job.run_path / "summary.json").exists():
+            return None
+        return run_job(job, cwd, keep_open=(fd,))
     finally:
-        lock_path(job).unlink(missing_ok=True)
+        os.close(fd)
 
 
 def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
     """Runs the jobs without a summary.json on `workers` processes; one failure stops nothing.
-    A run that another `run` process is running (its lock is held) is left to it."""
+    A run that another `run` process is running (its lock is held) or has finished is left to
+    it ("busy")."""
     todo = [job for job in jobs if not (job.run_path / "summary.json").exists()]
     result = {"skipped": [j for j in jobs if j not in todo], "done": [], "failed": [], "busy": []}
     print(
@@ -303,7 +295,7 @@ def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
             bar.update(1)
             bar.set_postfix(failed=len(result["failed"]))
     for job in result["busy"]:
-        print(f"running in another process (lock {lock_path(job)}): {job.name}")
+        print(f"run or finished by another process (lock {lock_path(job)}): {job.name}")
     for job, code in result["failed"]:
         print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
     return result

@@ -424,32 +424,47 @@ def test_run_grid_resumes(tmp_path, capsys):
     assert calls(tmp_path) == ["a", "c"]  # nothing ran the second time
 
 
-def test_run_grid_leaves_a_locked_run_to_its_process_and_takes_over_a_stale_lock(tmp_path, capsys):
-    """Two sweeps over one grid never start the same run: a lock naming a live process (this
-    test's) is left alone; one naming an ended process is taken over, and released after."""
-    import socket
-
+def test_run_grid_leaves_a_locked_run_to_its_holder_and_runs_once(tmp_path, capsys):
+    """Two sweeps over one grid never run the same run: a run whose lock another holder has (here
+    a second open file of this test) is left to it; a lock file nobody holds (a sweep that was
+    killed) does not stop a run; a run finished by another sweep after this one listed it is not
+    run again. Each lock is released after its run."""
     busy, stale, free = (fake_job(tmp_path, name) for name in ("busy", "stale", "free"))
-    for job, pid in ((busy, os.getpid()), (stale, ended_pid())):
-        benchmark.lock_path(job).parent.mkdir(parents=True, exist_ok=True)
-        benchmark.lock_path(job).write_text(f"{socket.gethostname()} {pid}\n")
+    holder = benchmark.claim(busy)
+    benchmark.lock_path(stale).write_text("some-host 12345\n")  # left behind, not held
     result = run_grid([busy, stale, free], workers=1, cwd=str(tmp_path))
     assert result["busy"] == [busy]
     assert names(result["done"]) == {("stale", 0), ("free", 0)}
     assert calls(tmp_path) == ["free", "stale"]
-    assert benchmark.lock_path(busy).exists()  # not ours to remove
-    assert not benchmark.lock_path(stale).exists() and not benchmark.lock_path(free).exists()
-    assert "running in another process" in capsys.readouterr().out
-    # A lock from another host cannot be checked: it is taken as live.
-    benchmark.lock_path(free).write_text("some-other-host 1\n")
-    assert not benchmark.claim(free)
+    assert "run or finished by another process" in capsys.readouterr().out
+    assert benchmark.claim(busy) is None  # still held by its holder
+    os.close(holder)
+    again = benchmark.claim(stale)  # released after the run
+    assert again is not None
+    os.close(again)
+    # Listed before another sweep finished it: the lock is free, but summary.json now exists.
+    late = fake_job(tmp_path, "late")
+    late.run_path.mkdir(parents=True)
+    (late.run_path / "summary.json").write_text("{}")
+    assert benchmark.run_claimed(late, str(tmp_path)) is None
+    assert "late" not in calls(tmp_path)
 
 
-def ended_pid() -> int:
-    """The pid of a process that has exited (and been reaped)."""
-    child = subprocess.Popen([sys.executable, "-c", ""])
-    child.wait()
-    return child.pid
+def test_a_run_holds_its_lock_until_its_own_process_ends(tmp_path):
+    """The run's process inherits the lock: a sweep killed while its run goes on does not free
+    the run for another sweep."""
+    job = fake_job(tmp_path, "child")
+    fd = benchmark.claim(job)
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"], pass_fds=(fd,))
+    try:
+        os.close(fd)  # the sweep lets go (or dies); the run's process still holds the lock
+        assert benchmark.claim(job) is None
+    finally:
+        child.kill()
+        child.wait()
+    fd = benchmark.claim(job)
+    assert fd is not None
+    os.close(fd)
 
 
 def test_a_failed_run_is_reported_and_the_others_finish(tmp_path, capsys):

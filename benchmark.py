@@ -260,14 +260,17 @@ def claim(job: Job) -> Optional[int]:
 
 
 def run_claimed(job: Job, cwd: str) -> Optional[int]:
-    """run_job under the run's lock. None: another `run` process holds the lock, or finished
-    the run after this sweep listed it (its summary.json exists now)."""
+    """run_job under the run's lock, in a clean run folder (an interrupted attempt's partial
+    folder is removed). None: another `run` process holds the lock, or finished the run after
+    this sweep listed it (its summary.json exists now)."""
     fd = claim(job)
     if fd is None:
         return None
     try:
         if (job.run_path / "summary.json").exists():
             return None
+        # An interrupted attempt left a partial folder: start clean, so no event files mix.
+        shutil.rmtree(job.run_path, ignore_errors=True)
         return run_job(job, cwd, keep_open=(fd,))
     finally:
         os.close(fd)

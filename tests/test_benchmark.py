@@ -450,6 +450,17 @@ def test_run_grid_leaves_a_locked_run_to_its_holder_and_runs_once(tmp_path, caps
     assert "late" not in calls(tmp_path)
 
 
+def test_an_interrupted_run_restarts_in_a_clean_folder(tmp_path):
+    """A run killed before its summary.json left a partial folder (an event file): the resumed
+    sweep removes it, so the new run's events do not mix with the old ones."""
+    job = fake_job(tmp_path, "resumed")
+    job.run_path.mkdir(parents=True)
+    (job.run_path / "events.out.tfevents.1.old").write_text("partial")
+    result = run_grid([job], workers=1, cwd=str(tmp_path))
+    assert names(result["done"]) == {("resumed", 0)}
+    assert sorted(p.name for p in job.run_path.iterdir()) == ["summary.json"]
+
+
 def test_a_run_holds_its_lock_until_its_own_process_ends(tmp_path):
     """The run's process inherits the lock: a sweep killed while its run goes on does not free
     the run for another sweep."""

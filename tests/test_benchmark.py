@@ -359,7 +359,7 @@ def test_main_rejects_an_unknown_method(capsys):
 def test_main_returns_1_when_a_run_failed(code, writes_summary, expected, tmp_path, monkeypatch):
     started = []
 
-    def fake_run_job(job, cwd):
+    def fake_run_job(job, cwd, keep_open=()):
         started.append(job)
         if writes_summary:
             job.run_path.mkdir(parents=True)

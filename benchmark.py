@@ -1590,15 +1590,19 @@ def matmul_rate(m: int = 512, k: int = 256, n: int = 256, seconds: float = 2.0) 
     return 2 * m * k * n * calls / elapsed
 
 
-def random_action_sps(steps: int, seed: int = 0, episode_length: Optional[int] = None) -> float:
+def random_action_sps(
+    steps: int, seed: int = 0, episode_length: Optional[int] = None, stock: bool = False
+) -> float:
     """Steps per second of uniform random actions in the crossing env as the scripts wrap it
-    (episodes cut at `episode_length` steps if given)."""
+    (episodes cut at `episode_length` steps if given; `stock`: MiniGrid's own env, its gen_obs,
+    under the same wrappers)."""
     import gymnasium as gym
 
     import envs
 
     def make():
-        env = envs.make_crossing(envs.TRAIN_LAYOUTS)
+        env_id = envs.CROSSING_ID if stock else envs.FAST_CROSSING_ID
+        env = envs.make_crossing(envs.TRAIN_LAYOUTS, env_id=env_id)
         env = env if episode_length is None else gym.wrappers.TimeLimit(env, episode_length)
         return gym.wrappers.RecordEpisodeStatistics(env)
 
@@ -1666,6 +1670,7 @@ def measure_speed(cmd: Speed) -> Path:
     rate = matmul_rate()
     floor = random_action_sps(cmd.crossing_steps)
     short_floor = random_action_sps(cmd.crossing_steps, episode_length=cmd.short_episode_length)
+    stock_floor = random_action_sps(cmd.crossing_steps, stock=True)
     results: dict[tuple[str, str], dict] = {}
     for family, scripts in SPEED_SCRIPTS.items():
         steps = cmd.cartpole_steps if family == "cartpole" else cmd.crossing_steps
@@ -1686,7 +1691,7 @@ def measure_speed(cmd: Speed) -> Path:
                     result["short_sps"] = timed_run(cmd, f"{stem}__short", short)["train_sps"]
                 results[script, version] = result
                 print(script, version or "current", result)
-    text = format_speed(cmd, results, rate, floor, short_floor)
+    text = format_speed(cmd, results, rate, (floor, short_floor, stock_floor))
     out = Path(cmd.out_dir) / "speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
@@ -1705,8 +1710,10 @@ def version_cells(results: dict, script: str, key: str, digits: int, baseline: b
     return [f"{old:.{digits}f}", f"{new:.{digits}f}", f"{speedup:.2f}x"]
 
 
-def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_floor: float) -> str:
-    """results/speed.md from the measurements of `measure_speed`."""
+def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ...]) -> str:
+    """results/speed.md from the measurements of `measure_speed`; floors: the crossing env's
+    random-action rates (the scripts' env, the same with short episodes, MiniGrid's own env)."""
+    floor, short_floor, stock_floor = floors
     baseline = f" beside the scripts at `{cmd.baseline}`" if cmd.baseline else ""
     command = "python benchmark.py speed" + (f" --baseline {cmd.baseline}" if cmd.baseline else "")
     has_baseline = bool(cmd.baseline)
@@ -1721,6 +1728,8 @@ def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_flo
         f"- matmul rate, fp32 512x256 @ 256x256 on one thread: {rate / 1e9:.1f} GFLOP/s",
         f"- crossing env with random actions (the PPO family's floor): {floor:.0f} steps/s; with",
         f"  episodes cut at {cmd.short_episode_length} steps: {short_floor:.0f} steps/s",
+        "- MiniGrid's own crossing env (its `gen_obs`, which `envs.CrossingEnv` replaces with a",
+        f"  numpy view giving the same observations), same wrappers: {stock_floor:.0f} steps/s",
         "",
         f"## SAC family: cart-pole, {cmd.cartpole_steps:,} steps at the defaults (batch 512)",
         "",
@@ -1750,18 +1759,20 @@ def format_speed(cmd: Speed, results: dict, rate: float, floor: float, short_flo
         "Steps/s with the random initial policy (~300-step episodes) and, in the last three",
         f"columns, with every episode cut at {cmd.short_episode_length} steps as a trained policy's",
         "are (RAPID's imitation steps and buffer inserts come per finished episode). Per step vs",
-        "PPO: time per step relative to `ppo_crossing.py` in the same regime.",
+        "PPO: time per step relative to `ppo_crossing.py` in the same regime. Of MiniGrid's own",
+        "rate: steps/s over the stock env's random-action rate.",
         "",
     ]
     header = ["script"]
     header += ["steps/s, baseline", "steps/s", "speed-up"] if has_baseline else ["steps/s"]
-    header += ["of the env rate", "per step vs PPO"]
+    header += ["of the env rate", "of MiniGrid's own rate", "per step vs PPO"]
     header += ["short episodes: steps/s", "of the env rate", "per step vs PPO"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for script in SPEED_SCRIPTS["crossing"]:
         new, base = results[script, ""], results[ppo, ""]
         row = [f"`{script}`", *version_cells(results, script, "train_sps", 0, has_baseline)]
-        row += [f"{new['train_sps'] / floor:.2f}", f"{base['train_sps'] / new['train_sps']:.2f}x"]
+        row += [f"{new['train_sps'] / floor:.2f}", f"{new['train_sps'] / stock_floor:.2f}"]
+        row += [f"{base['train_sps'] / new['train_sps']:.2f}x"]
         row += [f"{new['short_sps']:.0f}", f"{new['short_sps'] / short_floor:.2f}"]
         row += [f"{base['short_sps'] / new['short_sps']:.2f}x"]
         lines.append("| " + " | ".join(row) + " |")

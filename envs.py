@@ -290,15 +290,18 @@ gym.register(
 )
 
 
-def make_crossing(layouts: Sequence[int] = TRAIN_LAYOUTS) -> gym.Env:
+def make_crossing(
+    layouts: Sequence[int] = TRAIN_LAYOUTS, env_id: str = FAST_CROSSING_ID
+) -> gym.Env:
     """Simple crossing on the given layout seeds, flat 147-value observation, 324-step limit.
 
-    The reward is MiniGrid's 1 - 0.9·t/324 on reaching the goal, 0 otherwise.
+    The reward is MiniGrid's 1 - 0.9·t/324 on reaching the goal, 0 otherwise. env_id=CROSSING_ID
+    gives MiniGrid's own env (its gen_obs; same observations, slower) under the same wrappers.
     """
     layouts = tuple(layouts)
     if len(layouts) == 0:
         raise ValueError("layouts must name at least one layout seed, got an empty set")
-    env = gym.make(FAST_CROSSING_ID)
+    env = gym.make(env_id)
     env = FlatImageObservation(env)
     return LayoutSampler(env, layouts)
 

@@ -712,6 +712,7 @@ def test_report_never_mixes_run_lengths(tmp_path):
 def test_random_action_floor_is_positive():
     assert benchmark.random_action_sps(200) > 0
     assert benchmark.random_action_sps(200, episode_length=5) > 0
+    assert benchmark.random_action_sps(200, stock=True) > 0
 
 
 def test_matmul_rate_is_the_flops_of_the_timed_calls(monkeypatch):
@@ -743,7 +744,11 @@ def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_pat
     monkeypatch.setattr(benchmark, "timed_run", fake_timed_run)
     monkeypatch.setattr(benchmark, "update_flops", lambda cmd, path, name: 1e9)
     monkeypatch.setattr(benchmark, "matmul_rate", lambda: 100e9)
-    monkeypatch.setattr(benchmark, "random_action_sps", lambda steps, episode_length=None: 8000.0)
+    monkeypatch.setattr(
+        benchmark,
+        "random_action_sps",
+        lambda steps, episode_length=None, stock=False: 4000.0 if stock else 8000.0,
+    )
     monkeypatch.setattr(benchmark, "export_revision", lambda rev, folder: tmp_path / "old")
     cmd = benchmark.Speed(
         baseline="abc123",
@@ -765,9 +770,10 @@ def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_pat
     assert deeps[deeps.index("--aggregation-start") + 1] == "20"
     # dbc_sac: 26 -> 13 ms (2.00x), 13 / 10 ms of SAC = 1.30x; 1 GFLOP at 100 GFLOP/s = 10 ms
     assert "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 10.00 | 0.77 |" in text
-    # rapid: 1800 -> 3600 steps/s; 3600 / 8000 = 0.45 of the env; PPO 4000 / 3600 = 1.11x;
-    # short episodes: half of each
-    assert "| `rapid_ppo.py` | 1800 | 3600 | 2.00x | 0.45 | 1.11x | 1800 | 0.23 | 1.11x |" in text
+    # rapid: 1800 -> 3600 steps/s; 3600 / 8000 = 0.45 of the env, 3600 / 4000 = 0.90 of the
+    # stock env; PPO 4000 / 3600 = 1.11x; short episodes: half of each
+    row = "| `rapid_ppo.py` | 1800 | 3600 | 2.00x | 0.45 | 0.90 | 1.11x | 1800 | 0.23 | 1.11x |"
+    assert row in text
     assert "--baseline abc123" in text
 
 
@@ -925,12 +931,14 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
         for i, script in enumerate(benchmark.SPEED_SCRIPTS["crossing"])
     }
     cmd = benchmark.Speed(root=str(tmp_path))
-    text = benchmark.format_speed(cmd, results, 100e9, 8000.0, 4000.0)
+    text = benchmark.format_speed(cmd, results, 100e9, (8000.0, 4000.0, 2500.0))
     assert "baseline" not in text and "speed-up" not in text
     # dbc_sac: 20 ms, 2.00x SAC's 10 ms; 0.5 GFLOP at 100 GFLOP/s = 5 ms, a quarter of 20
     assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.50 | 5.00 | 0.25 |" in text
-    # rapid: 2000 steps/s = 0.25 of 8000, 2.00x PPO's time per step; short: 1000 of 4000
-    assert "| `rapid_ppo.py` | 2000 | 0.25 | 2.00x | 1000 | 0.25 | 2.00x |" in text
+    # rapid: 2000 steps/s = 0.25 of 8000 and 0.80 of the stock env's 2500, 2.00x PPO's time per
+    # step; short: 1000 of 4000
+    assert "| `rapid_ppo.py` | 2000 | 0.25 | 0.80 | 2.00x | 1000 | 0.25 | 2.00x |" in text
+    assert "MiniGrid's own crossing env" in text and "2500 steps/s" in text
 
 
 def test_report_leaves_out_runs_without_a_code_version(tmp_path):

@@ -479,6 +479,22 @@ def test_numpy_view_equals_minigrids_at_every_step():
     assert checked == 42 * 150
 
 
+def test_stock_crossing_env_is_minigrids_own_with_the_same_observations():
+    """make_crossing(env_id=CROSSING_ID): MiniGrid's class under the same wrappers, the same
+    observations on the same seed and actions as the scripts' numpy-view env."""
+    fast, stock = (envs.make_crossing(env_id=i) for i in (envs.FAST_CROSSING_ID, envs.CROSSING_ID))
+    assert type(stock.unwrapped) is minigrid.envs.CrossingEnv
+    assert isinstance(fast.unwrapped, envs.CrossingEnv)
+    (obs_a, _), (obs_b, _) = fast.reset(seed=3), stock.reset(seed=3)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    for action in np.random.default_rng(0).integers(0, 3, 60):
+        obs_a, _, terminated, truncated, _ = fast.step(int(action))
+        obs_b, *_ = stock.step(int(action))
+        np.testing.assert_array_equal(obs_a, obs_b)
+        if terminated or truncated:
+            break
+
+
 def test_numpy_view_falls_back_to_minigrid_for_other_objects():
     """A grid holding an object the numpy view does not model (a closed door hides what is behind
     it) is encoded by MiniGrid's own gen_obs."""

@@ -737,11 +737,15 @@ def format_statistics(experiment: str, runs: list[dict]) -> str:
     return "\n\n".join(f"{name}:\n\n" + "\n".join(lines) for name, lines in tables.items())
 
 
-def improvement_scores(experiment: str) -> list[tuple[str, str]]:
-    """(label, summary metric) of the scores the probability of improvement compares."""
+def improvement_scores(experiment: str) -> list[tuple[str, str, str]]:
+    """(label, summary metric, what it is scored on) of the scores the probability of
+    improvement compares; cart-pole's are scored per noise level (named where tabulated)."""
     if experiment == "crossing":
-        return [("Test", "final_test_return"), ("Unseen 32", "final_unseen_return")]
-    return [("Return", "final_eval_return")]
+        return [
+            ("Test", "final_test_return", "the 3 test layouts"),
+            ("Unseen 32", "final_unseen_return", "the 32 unseen layouts"),
+        ]
+    return [("Return", "final_eval_return", "")]
 
 
 def format_improvement(experiment: str, runs: list[dict]) -> str:
@@ -755,7 +759,7 @@ def format_improvement(experiment: str, runs: list[dict]) -> str:
     for m in METHODS[experiment]:
         if m == "deeps":
             continue
-        for label, metric in improvement_scores(experiment):
+        for label, metric, layouts in improvement_scores(experiment):
             deeps = {n: final_scores(runs, "deeps", metric, n) for n in noises}
             other = {n: final_scores(runs, m, metric, n) for n in noises}
             tasks = [n for n in noises if len(deeps[n]) and len(other[n])]
@@ -763,9 +767,7 @@ def format_improvement(experiment: str, runs: list[dict]) -> str:
                 continue
             x_tasks, y_tasks = [deeps[n] for n in tasks], [other[n] for n in tasks]
             point, low, high = probability_of_improvement(x_tasks, y_tasks)
-            task_names = (
-                "test layouts" if tasks == [None] else "sigma " + ", ".join(map(str, tasks))
-            )
+            task_names = layouts if tasks == [None] else "sigma " + ", ".join(map(str, tasks))
             runs_xy = f"{sum(map(len, x_tasks))} / {sum(map(len, y_tasks))}"
             lines.append(
                 f"| {METHODS[experiment][m][0]} | {label} | {task_names} | {runs_xy} | "

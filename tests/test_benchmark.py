@@ -830,6 +830,16 @@ def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
         == f"**{np.mean(sampled_means):.3f} ({np.std(sampled_means):.3f})**"
     )
     assert table_row(text, "PPO")[3:5] == ["–", "–"]
+    # DeePS's test 0.3 and 0.1 against PPO's 0.2: one pair won, one lost; PPO has no unseen score
+    improvement = text[text.index("| X | score |") : text.index("Performance profile")]
+    assert table_row(improvement, "PPO")[:5] == [
+        "PPO",
+        "Test",
+        "the 3 test layouts",
+        "2 / 1",
+        "0.50",
+    ]
+    assert "Unseen 32 | the 32 unseen layouts" not in improvement
     details = text[text.index("Success rate per layout") :]
     assert table_row(details, "layout") == ["layout", "DeePS"]  # PPO's run has no such record
     for i, k in enumerate(envs.ALL_UNSEEN_LAYOUTS):

@@ -1737,11 +1737,13 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "",
         "Time per update includes the step's env step and action. FLOP-bound: the update's matmul",
         "FLOPs (torch's FLOP counter) at the matmul rate above, as a fraction of the time taken.",
+        "FLOPs vs SAC: the least a sibling can cost relative to SAC where matmuls bound the update.",
         "",
     ]
     header = ["script"]
     header += ["ms/update, baseline", "ms/update", "speed-up"] if has_baseline else ["ms/update"]
-    header += ["vs SAC", "matmul GFLOP/update", "FLOP-bound ms", "FLOP-bound fraction"]
+    header += ["vs SAC", "matmul GFLOP/update", "FLOPs vs SAC", "FLOP-bound ms"]
+    header += ["FLOP-bound fraction"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for script in SPEED_SCRIPTS["cartpole"]:
         new = results[script, ""]
@@ -1750,6 +1752,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         row += [f"{new['ms_per_update'] / results[sac, '']['ms_per_update']:.2f}x"]
         row += [
             f"{new['flops'] / 1e9:.2f}",
+            f"{new['flops'] / results[sac, '']['flops']:.2f}x",
             f"{bound_ms:.2f}",
             f"{bound_ms / new['ms_per_update']:.2f}",
         ]

@@ -769,7 +769,7 @@ def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_pat
     deeps = dict(timed)["current__deeps_ppo_crossing"]
     assert deeps[deeps.index("--aggregation-start") + 1] == "20"
     # dbc_sac: 26 -> 13 ms (2.00x), 13 / 10 ms of SAC = 1.30x; 1 GFLOP at 100 GFLOP/s = 10 ms
-    assert "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 10.00 | 0.77 |" in text
+    assert "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 1.00x | 10.00 | 0.77 |" in text
     # rapid: 1800 -> 3600 steps/s; 3600 / 8000 = 0.45 of the env, 3600 / 4000 = 0.90 of the
     # stock env; PPO 4000 / 3600 = 1.11x; short episodes: half of each
     row = "| `rapid_ppo.py` | 1800 | 3600 | 2.00x | 0.45 | 0.90 | 1.11x | 1800 | 0.23 | 1.11x |"
@@ -933,7 +933,7 @@ def test_help_names_each_value_and_default(subcommand, capsys):
 def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     """Without --baseline: one measurement column per family, ratios to the family's base."""
     results = {
-        (script, ""): {"ms_per_update": 10.0 * (i + 1), "flops": 5e8}
+        (script, ""): {"ms_per_update": 10.0 * (i + 1), "flops": 5e8 * (1 + i / 4)}
         for i, script in enumerate(benchmark.SPEED_SCRIPTS["cartpole"])
     }
     results |= {
@@ -943,8 +943,9 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     cmd = benchmark.Speed(root=str(tmp_path))
     text = benchmark.format_speed(cmd, results, 100e9, (8000.0, 4000.0, 2500.0))
     assert "baseline" not in text and "speed-up" not in text
-    # dbc_sac: 20 ms, 2.00x SAC's 10 ms; 0.5 GFLOP at 100 GFLOP/s = 5 ms, a quarter of 20
-    assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.50 | 5.00 | 0.25 |" in text
+    # dbc_sac: 20 ms, 2.00x SAC's 10 ms; 0.625 GFLOP (1.25x SAC's 0.5) at 100 GFLOP/s = 6.25 ms,
+    # 0.31 of 20
+    assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.62 | 1.25x | 6.25 | 0.31 |" in text
     # rapid: 2000 steps/s = 0.25 of 8000 and 0.80 of the stock env's 2500, 2.00x PPO's time per
     # step; short: 1000 of 4000
     assert "| `rapid_ppo.py` | 2000 | 0.25 | 0.80 | 2.00x | 1000 | 0.25 | 2.00x |" in text

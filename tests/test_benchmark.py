@@ -839,7 +839,7 @@ def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
         "2 / 1",
         "0.50",
     ]
-    assert "Unseen 32 | the 32 unseen layouts" not in improvement
+    assert sum(line.startswith("| PPO |") for line in improvement.splitlines()) == 1
     details = text[text.index("Success rate per layout") :]
     assert table_row(details, "layout") == ["layout", "DeePS"]  # PPO's run has no such record
     for i, k in enumerate(envs.ALL_UNSEEN_LAYOUTS):

@@ -534,6 +534,7 @@ if __name__ == "__main__":
     num_updates, eval_count, last_eval, eval_history = 0, 0, float("nan"), []
     episode_intrinsic = 0.0  # the intrinsic reward summed over the current episode
     logged: dict[str, float] = {}
+    diverged = None  # why the run ended early: a loss became NaN or infinite
     diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
     progress = envs.progress_bar(args, args.total_timesteps, run_name)
@@ -657,6 +658,9 @@ if __name__ == "__main__":
                     if args.autotune:
                         losses["alpha_loss"] = alpha_loss
                     losses.update(repr_losses)
+                    diverged = envs.divergence(losses, global_step)
+                    if diverged:  # the run ends, scored at its last evaluation (SPEC 1)
+                        break
                     logged = envs.check_finite(losses, global_step)
                     for name, value in logged.items():
                         writer.add_scalar(f"losses/{name}", value, global_step)
@@ -672,6 +676,8 @@ if __name__ == "__main__":
                     writer.add_scalar(
                         "charts/SPS", global_step / (time.time() - start_time), global_step
                     )
+            if diverged:
+                break
 
         if global_step % args.eval_frequency == 0 or global_step == args.total_timesteps:
             eval_start = time.time()
@@ -693,6 +699,8 @@ if __name__ == "__main__":
             )
 
     progress.close()
+    if diverged:
+        print(f"DIVERGED: {diverged}; scored at its last evaluation", file=sys.stderr)
     wall_time = time.time() - start_time
     if args.save_model:
         nets = {"encoder": encoder, "qf1": qf1, "qf2": qf2, "actor": actor}
@@ -701,19 +709,20 @@ if __name__ == "__main__":
     summary = {
         "args": asdict(args),
         "code_version": code_version,
+        "diverged": diverged,
         "metrics": {
             "final_eval_return": last_eval,
-            "final_eval_return_std": float(eval_returns.std()),
-            "best_eval_return": max(v for _, v in eval_history),
+            "final_eval_return_std": float(eval_returns.std()) if eval_history else math.nan,
+            "best_eval_return": max((v for _, v in eval_history), default=math.nan),
             "num_updates": num_updates,
             **{f"final_{k}": v for k, v in logged.items()},
         },
         "diagnostics": envs.second_half_medians(diagnostics, args.total_timesteps),
         "eval_curve": eval_history,
         "wall_time": wall_time,
-        "sps": args.total_timesteps / wall_time,
+        "sps": global_step / wall_time,
         "eval_time": eval_time,
-        "train_sps": args.total_timesteps / (wall_time - eval_time),
+        "train_sps": global_step / (wall_time - eval_time),
     }
     envs.write_summary(run_path, summary)
     env.close()

@@ -21,7 +21,7 @@ import subprocess
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, Optional
 
 import gymnasium as gym
 import minigrid  # registers the MiniGrid ids with gymnasium
@@ -420,15 +420,21 @@ def progress_bar(args: RunArgs, total: int, run_name: str) -> tqdm:
     )
 
 
+def divergence(losses: dict[str, torch.Tensor], global_step: int) -> Optional[str]:
+    """Names the first loss that is NaN or infinite and the step (a diverged run), or None."""
+    for name, value in losses.items():
+        value = float(value.detach())
+        if not math.isfinite(value):
+            return f"loss '{name}' became {value} at step {global_step}"
+    return None
+
+
 def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
     """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
-    values = {name: float(value.detach()) for name, value in losses.items()}
-    for name, value in values.items():
-        if not math.isfinite(value):
-            raise FloatingPointError(
-                f"loss '{name}' became {value} at step {global_step}; stopping the run"
-            )
-    return values
+    reason = divergence(losses, global_step)
+    if reason:
+        raise FloatingPointError(f"{reason}; stopping the run")
+    return {name: float(value.detach()) for name, value in losses.items()}
 
 
 def write_summary(run_path: str, summary: dict) -> None:

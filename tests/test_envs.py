@@ -660,6 +660,15 @@ def test_check_finite_names_the_loss():
         )
 
 
+def test_divergence_names_the_first_nonfinite_loss():
+    import torch
+
+    finite = {"qf1_loss": torch.tensor(3.0), "actor_loss": torch.tensor(-1e30)}
+    assert envs.divergence(finite, 5) is None
+    losses = {**finite, "qf2_loss": torch.tensor(float("inf")), "x": torch.tensor(float("nan"))}
+    assert envs.divergence(losses, 5) == "loss 'qf2_loss' became inf at step 5"
+
+
 def test_invalid_flags_names_each_bad_flag_and_checks_torch_threads():
     args = envs.RunArgs(seed=-3, torch_threads=-1)
     errors = envs.invalid_flags(args, {"seed": envs.POSITIVE, "cuda": envs.UNIT_INTERVAL})

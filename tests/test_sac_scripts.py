@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import ast
 import io
+import json
 import math
+import re
 import sys
 
 import numpy as np
@@ -25,6 +27,7 @@ from conftest import (
     OBS_DIM,
     SAC,
     SCRIPTS,
+    SMALL_MODEL,
     SMOKE,
     TOTAL_STEPS,
     args_docstrings,
@@ -337,6 +340,26 @@ def test_log_frequency_below_policy_frequency(script, tmp_path):
     scalars = read_scalars(tmp_path / "r")
     assert len(scalars["losses/qf1_loss"]) == 4
     assert "losses/actor_loss" in scalars
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_diverged_run_ends_with_a_summary_scored_at_its_last_evaluation(script, tmp_path, capsys):
+    """SPEC 1: a loss that becomes infinite ends the run at the next log; summary.json names the
+    loss and step, and the final return is the last evaluation before it (step 20's here). A
+    critic learning rate of 1e20 sends Adam's first step to weights of ~1e20, so the squared TD
+    error overflows float32 at once."""
+    argv = "--total-timesteps 200 --learning-starts 40 --batch-size 8 --buffer-size 200".split()
+    argv += "--hidden-dim 8 --eval-frequency 20 --eval-episodes 2 --log-frequency 5".split()
+    argv += [*SMALL_MODEL * (script != SAC), "--q-lr", "1e20", "--run-name", "r"]
+    namespace = run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["diverged"] == namespace["diverged"]
+    assert re.fullmatch(r"loss '\w+' became (inf|nan) at step 40", summary["diverged"])
+    assert namespace["num_updates"] == 5  # the first logged update of the burst
+    assert [step for step, _ in summary["eval_curve"]] == [20]  # none at the burst's step
+    assert summary["metrics"]["final_eval_return"] == summary["eval_curve"][-1][1]
+    assert all(math.isfinite(v) for k, v in summary["metrics"].items() if k.startswith("final_"))
+    assert "DIVERGED: loss '" in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------------------------

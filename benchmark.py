@@ -301,6 +301,10 @@ def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
         print(f"run or finished by another process (lock {lock_path(job)}): {job.name}")
     for job, code in result["failed"]:
         print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
+    for job, _ in result["done"]:
+        diverged = json.loads((job.run_path / "summary.json").read_text()).get("diverged")
+        if diverged:
+            print(f"DIVERGED, scored at its last evaluation: {job.name}: {diverged}")
     return result
 
 
@@ -1251,12 +1255,31 @@ def write_report(
         )
     # A table rests only on runs whose code is known (a clean code_version in summary.json).
     runs = [r for r in found if known_code(r)]
+    # A diverged run counts at its last evaluation (SPEC 1); one that diverged before any
+    # evaluation has no score and is left out, named.
+    unscored = sorted(r["path"].name for r in runs if not r["summary"].get("eval_curve", [1]))
+    runs = [r for r in runs if r["path"].name not in unscored]
+    diverged = ", ".join(
+        f"{r['path'].name} ({r['summary']['diverged']})"
+        for r in sorted(runs, key=lambda r: r["path"].name)
+        if r["summary"].get("diverged")
+    )
     unversioned = sorted(r["path"].name for r in found if not known_code(r))
     left_out = (
         f"Left out: {len(unversioned)} run{'s' * (len(unversioned) != 1)} whose summary.json "
         f"records no clean code version ({', '.join(unversioned)})."
         if unversioned
         else "Left out: no run (every summary.json records its code version)."
+    ) + (
+        f" Left out, diverged before their first evaluation: {', '.join(unscored)}."
+        if unscored
+        else ""
+    )
+    diverged_note = (
+        "Diverged: runs that ended when a loss became NaN or infinite, scored at their last "
+        f"evaluation: {diverged}."
+        if diverged
+        else "Diverged: no run."
     )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
     out_profile = Path(out_dir) / f"{experiment}_profile.png"
@@ -1292,6 +1315,7 @@ def write_report(
             f"Paper's reported result: {PAPER_RESULTS[experiment]}",
             format_code_versions(runs),
             left_out,
+            diverged_note,
             f"![curves]({out_png.name})",
         ]
         + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])

@@ -8,11 +8,13 @@ from __future__ import annotations
 import importlib
 import itertools
 import json
+import math
 import os
 import shlex
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -385,9 +387,10 @@ with open(calls, "a") as f:
     f.write(name + "\\n")
 print("stdout of", name, "threads", os.environ["OMP_NUM_THREADS"], "cwd", os.getcwd())
 print("stderr of", name, file=sys.stderr)
-if write == "1":
+if write != "0":  # "1": a summary; other text: the summary of a run that diverged so
     pathlib.Path(run_path).mkdir(parents=True, exist_ok=True)
-    (pathlib.Path(run_path) / "summary.json").write_text("{}")
+    diverged = "" if write == "1" else '"diverged": "' + write + '"'
+    (pathlib.Path(run_path) / "summary.json").write_text("{" + diverged + "}")
 sys.exit(int(code))
 """
 
@@ -406,6 +409,17 @@ def calls(tmp_path: Path) -> list[str]:
 
 def names(pairs) -> set:
     return {(job.name, code) for job, code in pairs}
+
+
+def test_run_grid_names_the_runs_that_diverged(tmp_path, capsys):
+    jobs = [fake_job(tmp_path, "a"), fake_job(tmp_path, "b")]
+    command = (*jobs[1].command[:-1], "loss qf1_loss became inf at step 9")
+    jobs[1] = replace(jobs[1], command=command)
+    result = run_grid(jobs, workers=1, cwd=str(tmp_path))
+    assert names(result["done"]) == {("a", 0), ("b", 0)}
+    out = capsys.readouterr().out
+    assert "DIVERGED, scored at its last evaluation: b: loss qf1_loss became inf at step 9" in out
+    assert "DIVERGED, scored at its last evaluation: a" not in out
 
 
 def test_run_grid_resumes(tmp_path, capsys):
@@ -707,6 +721,39 @@ def test_report_never_mixes_run_lengths(tmp_path):
         )
         text = out.read_text()
         assert shown in text and hidden not in text
+
+
+def test_report_counts_a_diverged_run_at_its_last_evaluation_and_names_it(tmp_path):
+    """SPEC 1: a diverged run (summary.json's `diverged`) is tabulated at its final return, the
+    last evaluation before the divergence, and named; one with no evaluation is left out."""
+    runs = {
+        "dbc__noise0.5__seed1": (30.0, [[2000, 30.0]], None),
+        "dbc__noise0.5__seed2": (10.0, [[2000, 12.0], [4000, 10.0]], "loss 'qf1_loss' became inf"),
+        "dbc__noise0.5__seed3": (math.nan, [], "loss 'qf2_loss' became nan at step 1000"),
+    }
+    for name, (final, curve, diverged) in runs.items():
+        summary = {
+            "metrics": {"final_eval_return": final},
+            "eval_curve": curve,
+            "diverged": diverged,
+            "sps": 1.0,
+            "code_version": "abc",
+            "args": {"total_timesteps": 50000},
+        }
+        write_run(tmp_path / "bench", "sparse-cartpole", name, summary)
+    out = benchmark.write_report("sparse-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"))
+    text = out.read_text()
+    # seeds 1 and 2: 30 and 10, mean 20, std 10 (population); the only row, so in bold
+    assert table_row(text, "DBC")[1] == "**20.0 (10.0)**"
+    assert (
+        "Diverged: runs that ended when a loss became NaN or infinite, scored at their last "
+        "evaluation: dbc__noise0.5__seed2 (loss 'qf1_loss' became inf)." in text
+    )
+    assert "Left out, diverged before their first evaluation: dbc__noise0.5__seed3." in text
+    seed2 = tmp_path / "bench" / "sparse-cartpole" / "dbc__noise0.5__seed2" / "summary.json"
+    seed2.write_text(seed2.read_text().replace("\"loss 'qf1_loss' became inf\"", "null"))
+    out = benchmark.write_report("sparse-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"))
+    assert "Diverged: no run." in out.read_text()
 
 
 def test_random_action_floor_is_positive():

@@ -301,11 +301,16 @@ def run_grid(jobs: list[Job], workers: int, cwd: str = ".") -> dict[str, list]:
         print(f"run or finished by another process (lock {lock_path(job)}): {job.name}")
     for job, code in result["failed"]:
         print(f"FAILED (exit {code}): {job.name}; log: {job.log_path}")
-    for job, _ in result["done"]:
+    print_diverged([job for job, _ in result["done"]])
+    return result
+
+
+def print_diverged(jobs: list[Job]) -> None:
+    """Names the finished runs that ended when a loss became NaN or infinite (SPEC 1)."""
+    for job in jobs:
         diverged = json.loads((job.run_path / "summary.json").read_text()).get("diverged")
         if diverged:
             print(f"DIVERGED, scored at its last evaluation: {job.name}: {diverged}")
-    return result
 
 
 # ---------------------------------------------------------------------------------------------
@@ -462,6 +467,7 @@ def submit_grid(
         result["done" if ok else "failed"].append(job)
     for job in result["failed"]:
         print(f"FAILED {job.name}: {failure_note(job, records[job.name])}")
+    print_diverged(result["done"])
     finished_now = len(finished) + len(result["done"])
     print(f"{finished_now} of {len(jobs)} runs finished, {len(result['failed'])} failed")
     return result
@@ -697,7 +703,9 @@ def format_table(experiment: str, runs: list[dict]) -> str:
             )
             row.append(f"**{text}**" if np.isclose(v.mean(), best[c]) else text)
         seeds = sorted({len(cells[m, c]) for c in range(len(columns))})
-        sps = np.mean([r["summary"]["sps"] for r in runs if r["method"] == m])
+        mine = [r["summary"] for r in runs if r["method"] == m]
+        # a diverged run's steps/s is of a shorter run: its initial burst weighs more
+        sps = np.mean([s["sps"] for s in mine if not s.get("diverged")] or [s["sps"] for s in mine])
         label = METHODS[experiment][m][0]
         lines.append(
             f"| {label} | " + " | ".join(row) + f" | {'/'.join(map(str, seeds))} | {sps:.0f} |"
@@ -1036,6 +1044,19 @@ def format_verdicts(experiment: str, runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def cell_curves(
+    curves: list[tuple[np.ndarray, np.ndarray, bool]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The steps that a cell's runs share and each run's values there, from (steps, values,
+    diverged) per run. A diverged run's curve ends early: the steps are the other runs', and
+    np.interp holds its last value on, the score it counts at (SPEC 1)."""
+    grids = [s for s, _, diverged in curves if not diverged] or [curves[0][0]]
+    steps = grids[0]
+    for s in grids[1:]:
+        steps = np.intersect1d(steps, s)
+    return steps, np.stack([np.interp(steps, s, v) for s, v, _ in curves])
+
+
 def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     """Mean evaluation curve per method with a 95% Student-t confidence band, one panel per
     setting. Each method keeps one color in every panel, and one legend lists them all.
@@ -1056,14 +1077,12 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     legend: dict[str, object] = {}
     for ax, (title, noise, tag) in zip(axes[0], panels):
         for m in METHODS[experiment]:
-            curves = [run_curve(r, tag) for r in runs if r["method"] == m and r["noise"] == noise]
+            cell = [r for r in runs if r["method"] == m and r["noise"] == noise]
+            curves = [(*run_curve(r, tag), bool(r["summary"].get("diverged"))) for r in cell]
             curves = [c for c in curves if len(c[0])]
             if not curves:
                 continue
-            steps = curves[0][0]
-            for s, _ in curves[1:]:
-                steps = np.intersect1d(steps, s)
-            values = np.stack([np.interp(steps, s, v) for s, v in curves])
+            steps, values = cell_curves(curves)
             mean = values.mean(axis=0)
             (line,) = ax.plot(steps, mean, color=colors[m], label=METHODS[experiment][m][0])
             legend.setdefault(m, line)
@@ -1255,10 +1274,7 @@ def write_report(
         )
     # A table rests only on runs whose code is known (a clean code_version in summary.json).
     runs = [r for r in found if known_code(r)]
-    # A diverged run counts at its last evaluation (SPEC 1); one that diverged before any
-    # evaluation has no score and is left out, named.
-    unscored = sorted(r["path"].name for r in runs if not r["summary"].get("eval_curve", [1]))
-    runs = [r for r in runs if r["path"].name not in unscored]
+    # A diverged run counts at its last evaluation (SPEC 1), and is named.
     diverged = ", ".join(
         f"{r['path'].name} ({r['summary']['diverged']})"
         for r in sorted(runs, key=lambda r: r["path"].name)
@@ -1270,10 +1286,6 @@ def write_report(
         f"records no clean code version ({', '.join(unversioned)})."
         if unversioned
         else "Left out: no run (every summary.json records its code version)."
-    ) + (
-        f" Left out, diverged before their first evaluation: {', '.join(unscored)}."
-        if unscored
-        else ""
     )
     diverged_note = (
         "Diverged: runs that ended when a loss became NaN or infinite, scored at their last "

@@ -465,10 +465,12 @@ if __name__ == "__main__":
             )
 
     progress.close()
+    if diverged and not eval_history:  # nothing to score it at
+        raise FloatingPointError(f"{diverged}, before the first evaluation; stopping the run")
     if diverged:
         print(f"DIVERGED: {diverged}; scored at its last evaluation", file=sys.stderr)
     wall_time = time.time() - start_time
-    if args.save_model:
+    if args.save_model and not diverged:  # a diverged run's weights are NaN
         nets = {"encoder": encoder, "qf1": qf1, "qf2": qf2, "actor": actor}
         torch.save({k: m.state_dict() for k, m in nets.items()}, os.path.join(run_path, "model.pt"))
     summary = {
@@ -477,8 +479,8 @@ if __name__ == "__main__":
         "diverged": diverged,
         "metrics": {
             "final_eval_return": last_eval,
-            "final_eval_return_std": float(eval_returns.std()) if eval_history else math.nan,
-            "best_eval_return": max((v for _, v in eval_history), default=math.nan),
+            "final_eval_return_std": float(eval_returns.std()),
+            "best_eval_return": max(v for _, v in eval_history),
             "num_updates": num_updates,
             **{f"final_{k}": v for k, v in logged.items()},
         },

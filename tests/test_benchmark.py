@@ -8,7 +8,6 @@ from __future__ import annotations
 import importlib
 import itertools
 import json
-import math
 import os
 import shlex
 import shutil
@@ -725,35 +724,46 @@ def test_report_never_mixes_run_lengths(tmp_path):
 
 def test_report_counts_a_diverged_run_at_its_last_evaluation_and_names_it(tmp_path):
     """SPEC 1: a diverged run (summary.json's `diverged`) is tabulated at its final return, the
-    last evaluation before the divergence, and named; one with no evaluation is left out."""
+    last evaluation before the divergence, and named; its steps/s (a shorter run's) is not."""
     runs = {
-        "dbc__noise0.5__seed1": (30.0, [[2000, 30.0]], None),
-        "dbc__noise0.5__seed2": (10.0, [[2000, 12.0], [4000, 10.0]], "loss 'qf1_loss' became inf"),
-        "dbc__noise0.5__seed3": (math.nan, [], "loss 'qf2_loss' became nan at step 1000"),
+        "dbc__noise0.5__seed1": (30.0, [[2000, 30.0]], None, 10.0),
+        "dbc__noise0.5__seed2": (10.0, [[2000, 10.0]], "loss 'qf1_loss' became inf", 99.0),
     }
-    for name, (final, curve, diverged) in runs.items():
+    for name, (final, curve, diverged, sps) in runs.items():
         summary = {
             "metrics": {"final_eval_return": final},
             "eval_curve": curve,
             "diverged": diverged,
-            "sps": 1.0,
+            "sps": sps,
             "code_version": "abc",
             "args": {"total_timesteps": 50000},
         }
         write_run(tmp_path / "bench", "sparse-cartpole", name, summary)
     out = benchmark.write_report("sparse-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"))
     text = out.read_text()
-    # seeds 1 and 2: 30 and 10, mean 20, std 10 (population); the only row, so in bold
-    assert table_row(text, "DBC")[1] == "**20.0 (10.0)**"
+    # seeds 1 and 2: 30 and 10, mean 20, std 10 (population); the only row, so in bold; steps/s
+    # seed 1's alone
+    assert table_row(text, "DBC")[1:] == ["**20.0 (10.0)**", "2", "10"]
     assert (
         "Diverged: runs that ended when a loss became NaN or infinite, scored at their last "
         "evaluation: dbc__noise0.5__seed2 (loss 'qf1_loss' became inf)." in text
     )
-    assert "Left out, diverged before their first evaluation: dbc__noise0.5__seed3." in text
     seed2 = tmp_path / "bench" / "sparse-cartpole" / "dbc__noise0.5__seed2" / "summary.json"
     seed2.write_text(seed2.read_text().replace("\"loss 'qf1_loss' became inf\"", "null"))
     out = benchmark.write_report("sparse-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"))
     assert "Diverged: no run." in out.read_text()
+    assert table_row(out.read_text(), "DBC")[3] == "54"  # (10 + 99) / 2, rounded
+
+
+def test_cell_curves_hold_a_diverged_runs_last_value_on():
+    finished = (np.array([1, 2, 3, 4]), np.array([1.0, 2.0, 3.0, 4.0]), False)
+    other = (np.array([2, 3, 4, 5]), np.array([0.0, 0.0, 0.0, 0.0]), False)
+    diverged = (np.array([1, 2]), np.array([7.0, 9.0]), True)
+    steps, values = benchmark.cell_curves([finished, other, diverged])
+    np.testing.assert_array_equal(steps, [2, 3, 4])
+    np.testing.assert_array_equal(values, [[2, 3, 4], [0, 0, 0], [9, 9, 9]])
+    steps, values = benchmark.cell_curves([diverged])
+    np.testing.assert_array_equal(values, [[7, 9]])
 
 
 def test_random_action_floor_is_positive():

@@ -350,7 +350,7 @@ def test_diverged_run_ends_with_a_summary_scored_at_its_last_evaluation(script, 
     error overflows float32 at once."""
     argv = "--total-timesteps 200 --learning-starts 40 --batch-size 8 --buffer-size 200".split()
     argv += "--hidden-dim 8 --eval-frequency 20 --eval-episodes 2 --log-frequency 5".split()
-    argv += [*SMALL_MODEL * (script != SAC), "--q-lr", "1e20", "--run-name", "r"]
+    argv += [*SMALL_MODEL * (script != SAC), "--q-lr", "1e20", "--save-model", "--run-name", "r"]
     namespace = run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["diverged"] == namespace["diverged"]
@@ -359,7 +359,15 @@ def test_diverged_run_ends_with_a_summary_scored_at_its_last_evaluation(script, 
     assert [step for step, _ in summary["eval_curve"]] == [20]  # none at the burst's step
     assert summary["metrics"]["final_eval_return"] == summary["eval_curve"][-1][1]
     assert all(math.isfinite(v) for k, v in summary["metrics"].items() if k.startswith("final_"))
+    assert summary["sps"] * summary["wall_time"] == pytest.approx(40)  # steps run, not 200
     assert "DIVERGED: loss '" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "model.pt").exists()  # not saved: its weights are NaN
+    # Diverged before any evaluation: nothing to score it at, so it stops with the error.
+    argv[argv.index("--eval-frequency") + 1] = "100"
+    argv[argv.index("r")] = "r2"
+    with pytest.raises(FloatingPointError, match="at step 40, before the first evaluation"):
+        run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
+    assert not (tmp_path / "r2" / "summary.json").exists()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import shlex
+from dataclasses import replace
 
 import pytest
 import tyro
@@ -112,6 +113,8 @@ def test_the_dry_run_is_the_same_for_both_launchers(capsys, monkeypatch):
 
 def test_a_grid_is_submitted_once_and_finished_runs_are_skipped(tmp_path, capsys):
     jobs = [fake_job(tmp_path, name) for name in ("a", "b", "c")]
+    # c's run diverges (its summary names the loss): it counts as done, and is named
+    jobs[2] = replace(jobs[2], command=(*jobs[2].command[:-1], "loss x became nan at step 9"))
     jobs[1].run_path.mkdir(parents=True)
     (jobs[1].run_path / "summary.json").write_text("{}")
     cluster = LocalCluster(tmp_path / "submitit")
@@ -130,6 +133,8 @@ def test_a_grid_is_submitted_once_and_finished_runs_are_skipped(tmp_path, capsys
     out = capsys.readouterr().out
     assert "3 runs in the grid, 1 already finished, 0 queued or running, 2 to submit" in out
     assert "3 of 3 runs finished, 0 failed" in out
+    assert "DIVERGED, scored at its last evaluation: c: loss x became nan at step 9" in out
+    assert "DIVERGED, scored at its last evaluation: a" not in out
 
     again = submit_grid(jobs, NoCluster(), wait=True, queue_states=lambda: {})
     assert again["skipped"] == jobs and again["submitted"] == []

@@ -129,6 +129,20 @@ METHOD_NOISE_LEVELS = {
 }
 DEFAULT_NOISE_LEVELS = {"noise-frontier": FRONTIER_NOISE_LEVELS}
 
+# Points that two experiments share: noise-frontier's methods at sigma = 1 with 8 noise
+# dimensions are sparse-cartpole's (same script, flags and noise, so the same command). They run
+# and are read in sparse-cartpole's folder, once for both.
+SHARED_POINTS = {"noise-frontier": ("sparse-cartpole", (1.0,))}
+
+
+def shared_with(experiment: str, method: str, noise: Optional[float]) -> Optional[str]:
+    """The experiment whose folder holds this point's runs, where another holds them."""
+    other, levels = SHARED_POINTS.get(experiment, (None, ()))
+    if other is None or noise not in levels or method not in METHODS[other]:
+        return None
+    return other if METHODS[other][method][1:] == METHODS[experiment][method][1:] else None
+
+
 # What the paper reports (SPEC 10); its Table 2 and 3 bodies were lost with the extraction.
 PAPER_RESULTS = {
     "sparse-cartpole": "SAC about 200 at sigma = 0, then fails as the noise grows; DBC never "
@@ -183,7 +197,6 @@ def build_grid(
     if experiment != "crossing":
         default = DEFAULT_NOISE_LEVELS.get(experiment, NOISE_LEVELS)
         settings = tuple(noise_levels) if noise_levels is not None else default
-    out = Path(root) / experiment
     jobs = []
     for seed in range(first_seed, first_seed + seeds):
         for noise in settings:
@@ -193,6 +206,7 @@ def build_grid(
                     continue
                 _, script, flags = table[method]
                 name = run_name(method, noise, seed, total_timesteps)
+                out = Path(root) / (shared_with(experiment, method, noise) or experiment)
                 script_path = os.path.relpath(PROJECT_DIR / script)
                 command = [python, script_path, *flags.split(), "--seed", str(seed)]
                 if noise is not None:
@@ -588,9 +602,20 @@ def performance_profile(
 
 
 def load_runs(experiment: str, root: str = "bench_runs") -> list[dict]:
-    """The finished runs of an experiment: method, noise, seed, summary, run path."""
+    """The finished runs of an experiment: method, noise, seed, summary, run path (its shared
+    points' runs from the other experiment's folder, SHARED_POINTS)."""
     runs = []
-    for summary_path in sorted((Path(root) / experiment).glob("*/summary.json")):
+    folders = [experiment] + ([SHARED_POINTS[experiment][0]] if experiment in SHARED_POINTS else [])
+    for folder in folders:
+        runs += load_folder_runs(experiment, Path(root) / folder, folder != experiment)
+    return runs
+
+
+def load_folder_runs(experiment: str, folder: Path, shared_only: bool) -> list[dict]:
+    """The finished runs of an experiment's methods in one folder; shared_only: only the points
+    it shares with the folder's experiment."""
+    runs = []
+    for summary_path in sorted(folder.glob("*/summary.json")):
         name = summary_path.parent.name
         method, *rest = name.split("__")
         if method not in METHODS[experiment]:
@@ -602,6 +627,8 @@ def load_runs(experiment: str, root: str = "bench_runs") -> list[dict]:
                     parts[key] = (
                         float(part[len(key) :]) if key == "noise" else int(part[len(key) :])
                     )
+        if shared_only and shared_with(experiment, method, parts["noise"]) is None:
+            continue  # the other experiment's own point, not one of the shared ones
         with open(summary_path) as f:
             summary = json.load(f)
         runs.append({"method": method, **parts, "summary": summary, "path": summary_path.parent})
@@ -1312,7 +1339,15 @@ def write_report(
     text = "\n\n".join(
         [
             f"# {experiment}: results",
-            f"{len(runs)} finished runs under `{Path(root) / experiment}`, "
+            f"{len(runs)} finished runs under `{Path(root) / experiment}`"
+            + (
+                f" (sigma = {', '.join(map(str, SHARED_POINTS[experiment][1]))} with 8 noise "
+                f"dimensions under `{Path(root) / SHARED_POINTS[experiment][0]}`: the same "
+                "runs as that experiment's)"
+                if experiment in SHARED_POINTS
+                else ""
+            )
+            + ", "
             f"{'/'.join(map(str, steps))} environment steps each. Cells: mean (std) over seeds of "
             + (
                 "the mean return of the last 100 training episodes (Train), of 30 test "

@@ -150,6 +150,13 @@ ONLY_AT = {
 }
 
 
+# noise-frontier's points that are sparse-cartpole's (same script, flags and noise): they run in
+# sparse-cartpole's folder.
+SHARED = {
+    ("noise-frontier", m, 1.0): "sparse-cartpole" for m in ("sac-alpha1", "deeps-alpha1", "deeps")
+}
+
+
 def settings_of(experiment: str, method: str) -> tuple:
     return ONLY_AT.get((experiment, method), SETTINGS[experiment])
 
@@ -189,7 +196,7 @@ def script_of(path: str, cwd: Path) -> Path:
 
 def check_job(job: Job, experiment: str, root: Path, steps=None, python=sys.executable) -> None:
     """The job's command line, run name and folders are the ones its method and setting call for."""
-    out = root / experiment
+    out = root / SHARED.get((experiment, job.method, job.noise), experiment)
     assert job.command[0] == python
     assert script_of(job.command[1], Path.cwd()).name == GRIDS[experiment][job.method][0]
     assert options(job.command[2:]) == expected_options(
@@ -280,7 +287,7 @@ def test_every_command_parses_with_its_scripts_args(experiment, tmp_path):
         args = tyro.cli(module.Args, args=list(job.command[2:]))
         assert (args.seed, args.run_dir, args.run_name) == (
             job.seed,
-            str(tmp_path / experiment),
+            str(tmp_path / SHARED.get((experiment, job.method, job.noise), experiment)),
             job.name,
         )
         assert args.total_timesteps == 1000
@@ -670,7 +677,7 @@ def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):
     alone at 0.1): a method must not take another's color because it is first in its panel."""
     pytest.importorskip("matplotlib")
     settings = [("sac", 0.0), ("dbc", 0.0), ("deeps", 0.1), ("dbc", 1.0), ("sac", 1.0)]
-    runs = [{"method": m, "noise": n, "seed": 1} for m, n in settings]
+    runs = [{"method": m, "noise": n, "seed": 1, "summary": {}} for m, n in settings]
     steps = np.array([2000, 4000])
     monkeypatch.setattr(benchmark, "run_curve", lambda run, tag: (steps, np.array([1.0, 2.0])))
     fig = benchmark.plot_curves("sparse-cartpole", runs, tmp_path / "curves.png")
@@ -951,6 +958,29 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     reloaded = benchmark.load_diagnostics_curve({"path": run.path})
     np.testing.assert_allclose(reloaded["metric/target"], expected_curve, rtol=1e-6)
     assert (tmp_path / "sparse-cartpole-metric.png").stat().st_size > 5_000
+
+
+def test_noise_frontier_shares_its_sigma_1_points_with_the_sparse_cartpole(tmp_path):
+    """The shared points run once, in sparse-cartpole's folder, with sparse-cartpole's command;
+    the noise-frontier report reads them there, and none of sparse-cartpole's own points."""
+    frontier = build_grid("noise-frontier", 1, root=str(tmp_path))
+    sparse = {job.run_path: job for job in build_grid("sparse-cartpole", 1, root=str(tmp_path))}
+    shared = [job for job in frontier if (job.run_path.parent.name == "sparse-cartpole")]
+    assert sorted(job.name for job in shared) == sorted(
+        f"{m}__noise1.0__seed1" for (_, m, _) in SHARED
+    )
+    for job in shared:
+        assert job.command == sparse[job.run_path].command
+    for name in ("deeps__noise1.0__seed1", "deeps__noise0.5__seed1", "sac__noise1.0__seed1"):
+        write_run(tmp_path, "sparse-cartpole", name, {"metrics": {}})
+    write_run(tmp_path, "noise-frontier", "deeps__noise2.0__seed1", {"metrics": {}})
+    got = sorted(
+        (r["path"].parent.name, r["path"].name) for r in load_runs("noise-frontier", str(tmp_path))
+    )
+    assert got == [
+        ("noise-frontier", "deeps__noise2.0__seed1"),
+        ("sparse-cartpole", "deeps__noise1.0__seed1"),
+    ]
 
 
 def test_noise_frontier_report_plots_return_against_noise(tmp_path):

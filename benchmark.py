@@ -1604,6 +1604,9 @@ class Speed:
     """run length of the crossing scripts (DeePS switches to aggregation at half of it)"""
     short_episode_length: int = 21
     """the crossing runs again with episodes cut at this many steps (a trained policy's length)"""
+    repeats: int = 1
+    """timed runs per script and version, the pairs interleaved; each figure is their median
+    (on a shared machine one run's ratios move by up to about 20%)"""
     root: str = "bench_runs/speed"
     """where the speed runs go"""
     out_dir: str = "results"
@@ -1732,6 +1735,11 @@ def update_flops(cmd: Speed, script_path: Path, name: str) -> float:
     return float(out.read_text()) / summary["metrics"]["num_updates"]
 
 
+def median_timing(timings: list[dict]) -> dict:
+    """Each measurement's median over the repeats."""
+    return {key: float(np.median([t[key] for t in timings])) for key in timings[0]}
+
+
 def measure_speed(cmd: Speed) -> Path:
     """Runs each script (and its baseline copy) one after another and writes results/speed.md."""
     versions = {"": PROJECT_DIR}
@@ -1748,22 +1756,30 @@ def measure_speed(cmd: Speed) -> Path:
     for family, scripts in SPEED_SCRIPTS.items():
         steps = cmd.cartpole_steps if family == "cartpole" else cmd.crossing_steps
         for script in scripts:
+            timings: dict[str, list[dict]] = {version: [] for version in versions}
+            for repeat in range(cmd.repeats):  # interleaved: a slow spell hits both versions
+                for version, folder in versions.items():
+                    path, stem = folder / script, f"{version or 'current'}__{Path(script).stem}"
+                    stem += f"__{repeat + 1}" if cmd.repeats > 1 else ""
+                    flags = speed_flags(script, steps)
+                    summary = timed_run(cmd, stem, [sys.executable, str(path), *flags])
+                    timing = {"train_sps": summary["train_sps"]}
+                    if family == "cartpole":
+                        train_time = steps / summary["train_sps"]
+                        timing["ms_per_update"] = (
+                            1e3 * train_time / summary["metrics"]["num_updates"]
+                        )
+                    else:
+                        short = [sys.executable, "-c", SHORT_EPISODES, str(path)]
+                        short += [str(cmd.short_episode_length), *flags]
+                        timing["short_sps"] = timed_run(cmd, f"{stem}__short", short)["train_sps"]
+                    timings[version].append(timing)
+                    print(script, version or "current", timing)
             for version, folder in versions.items():
-                path, stem = folder / script, f"{version or 'current'}__{Path(script).stem}"
-                flags = speed_flags(script, steps)
-                summary = timed_run(cmd, stem, [sys.executable, str(path), *flags])
-                result = {"train_sps": summary["train_sps"]}
-                if family == "cartpole":
-                    train_time = steps / summary["train_sps"]
-                    result["ms_per_update"] = 1e3 * train_time / summary["metrics"]["num_updates"]
-                    if not version:  # the FLOP-bound fraction is the current code's
-                        result["flops"] = update_flops(cmd, path, f"{stem}__flops")
-                else:
-                    short = [sys.executable, "-c", SHORT_EPISODES, str(path)]
-                    short += [str(cmd.short_episode_length), *flags]
-                    result["short_sps"] = timed_run(cmd, f"{stem}__short", short)["train_sps"]
-                results[script, version] = result
-                print(script, version or "current", result)
+                results[script, version] = median_timing(timings[version])
+                if family == "cartpole" and not version:  # the FLOP-bound fraction: current code
+                    stem = f"current__{Path(script).stem}__flops"
+                    results[script, version]["flops"] = update_flops(cmd, folder / script, stem)
     text = format_speed(cmd, results, rate, (floor, short_floor, stock_floor))
     out = Path(cmd.out_dir) / "speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -1789,6 +1805,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
     floor, short_floor, stock_floor = floors
     baseline = f" beside the scripts at `{cmd.baseline}`" if cmd.baseline else ""
     command = "python benchmark.py speed" + (f" --baseline {cmd.baseline}" if cmd.baseline else "")
+    command += f" --repeats {cmd.repeats}" if cmd.repeats > 1 else ""
     has_baseline = bool(cmd.baseline)
     sac, ppo = SPEED_SCRIPTS["cartpole"][0], SPEED_SCRIPTS["crossing"][0]
     lines = [
@@ -1796,7 +1813,12 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "",
         f"`{command}`: the working tree's scripts (`{code_version_of_tree()}`){baseline}, one",
         "torch thread each, one run at a time, evaluation time excluded. The same seed and flags in",
-        "both columns.",
+        "both columns. "
+        + (
+            f"Each figure is the median of {cmd.repeats} runs, baseline and current interleaved."
+            if cmd.repeats > 1
+            else "Each figure is one run: on a shared machine its ratios move by up to about 20%."
+        ),
         "",
         f"- matmul rate, fp32 512x256 @ 256x256 on one thread: {rate / 1e9:.1f} GFLOP/s",
         f"- crossing env with random actions (the PPO family's floor): {floor:.0f} steps/s; with",

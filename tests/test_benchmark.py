@@ -788,6 +788,55 @@ def test_matmul_rate_is_the_flops_of_the_timed_calls(monkeypatch):
     assert rate == pytest.approx(2 * 8 * 4 * 2 * 3 / 2.0)
 
 
+def fake_speed_run(monkeypatch, tmp_path, fake_timed_run, repeats: int) -> str:
+    """results/speed.md of `measure_speed` with the timed runs faked (1 GFLOP per update, 100
+    GFLOP/s, random actions at 8,000 steps/s and MiniGrid's own env at 4,000)."""
+    monkeypatch.setattr(benchmark, "timed_run", fake_timed_run)
+    monkeypatch.setattr(benchmark, "update_flops", lambda cmd, path, name: 1e9)
+    monkeypatch.setattr(benchmark, "matmul_rate", lambda: 100e9)
+    monkeypatch.setattr(
+        benchmark,
+        "random_action_sps",
+        lambda steps, episode_length=None, stock=False: 4000.0 if stock else 8000.0,
+    )
+    monkeypatch.setattr(benchmark, "export_revision", lambda rev, folder: tmp_path / "old")
+    cmd = benchmark.Speed(
+        baseline="abc123",
+        cartpole_steps=1000,
+        crossing_steps=40,
+        root=str(tmp_path / "r"),
+        out_dir=str(tmp_path / "o"),
+        repeats=repeats,
+    )
+    return benchmark.measure_speed(cmd).read_text()
+
+
+def test_speed_repeats_interleave_the_versions_and_take_medians(tmp_path, monkeypatch):
+    """--repeats 3: baseline, current, baseline, current, ... per script; each figure is the
+    median of its three runs (a slow spell in one run does not move it)."""
+    calls = []
+    slow = {1: 1.0, 2: 3.0, 3: 1.1}  # the second repeat runs 3x slower
+
+    def fake_timed_run(cmd, name, command):
+        calls.append(name)
+        version, stem, repeat = name.split("__")[:3]
+        speedup = (1.0 if version == "baseline" else 2.0) / slow[int(repeat)]
+        if stem in ("sac_continuous_cartpole", "dbc_sac", "deeps_sac"):
+            return {"train_sps": 1e3 / (20.0 / speedup), "metrics": {"num_updates": 1000}}
+        return {"train_sps": 1000.0 * speedup}
+
+    text = fake_speed_run(monkeypatch, tmp_path, fake_timed_run, repeats=3)
+    sac = [name for name in calls if "sac_continuous" in name]
+    assert sac == [
+        f"{v}__sac_continuous_cartpole__{r}" for r in (1, 2, 3) for v in ("baseline", "current")
+    ]
+    # medians: baseline 20 x 1.1 = 22 ms, current 11 ms; steps/s 1000 / 1.1 and 2000 / 1.1
+    assert "| `sac_continuous_cartpole.py` | 22.00 | 11.00 | 2.00x | 1.00x |" in text
+    assert "| `ppo_crossing.py` | 909 | 1818 | 2.00x |" in text
+    assert "`python benchmark.py speed --baseline abc123 --repeats 3`" in text
+    assert "Each figure is the median of 3 runs, baseline and current interleaved." in text
+
+
 def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_path, monkeypatch):
     """measure_speed: each script's baseline copy, then the working tree's, with the same flags;
     the table's ratios recomputed here from the fake measurements."""
@@ -805,23 +854,7 @@ def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_pat
         short = 0.5 if name.endswith("__short") else 1.0
         return {"train_sps": sps[stem] * speedup * short}
 
-    monkeypatch.setattr(benchmark, "timed_run", fake_timed_run)
-    monkeypatch.setattr(benchmark, "update_flops", lambda cmd, path, name: 1e9)
-    monkeypatch.setattr(benchmark, "matmul_rate", lambda: 100e9)
-    monkeypatch.setattr(
-        benchmark,
-        "random_action_sps",
-        lambda steps, episode_length=None, stock=False: 4000.0 if stock else 8000.0,
-    )
-    monkeypatch.setattr(benchmark, "export_revision", lambda rev, folder: tmp_path / "old")
-    cmd = benchmark.Speed(
-        baseline="abc123",
-        cartpole_steps=1000,
-        crossing_steps=40,
-        root=str(tmp_path / "r"),
-        out_dir=str(tmp_path / "o"),
-    )
-    text = benchmark.measure_speed(cmd).read_text()
+    text = fake_speed_run(monkeypatch, tmp_path, fake_timed_run, repeats=1)
     scripts = [s for family in benchmark.SPEED_SCRIPTS.values() for s in family]
     timed = [(name, command) for name, command in calls if not name.endswith("__short")]
     assert [name for name, _ in timed] == [

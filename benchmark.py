@@ -1874,7 +1874,57 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         row += [f"{new['short_sps']:.0f}", f"{new['short_sps'] / short_floor:.2f}"]
         row += [f"{base['short_sps'] / new['short_sps']:.2f}x"]
         lines.append("| " + " | ".join(row) + " |")
+    lines += [
+        "",
+        "## Targets",
+        "",
+        "The speed issue's targets, checked on the figures above. The PPO family's floor is given",
+        "against both envs: MiniGrid's own (the target's wording) and the scripts' numpy view.",
+        "",
+        "| target | script | measured | met |",
+        "|---|---|---|---|",
+    ]
+    for target, script, measured, met in speed_targets(results, floors, has_baseline):
+        lines.append(f"| {target} | `{script}` | {measured} | {'yes' if met else 'no'} |")
     return "\n".join(lines) + "\n"
+
+
+# The speed issue's targets: SAC 1.5x faster per update than the baseline, DBC and DeePS at most
+# 1.3x SAC per update, the PPO family at least half the env's random-action rate, and RAPID,
+# DBC-PPO and DeePS-PPO at most 1.5x PPO per step with random and with trained-length episodes.
+SAC_SPEEDUP_TARGET, SAC_SIBLING_TARGET = 1.5, 1.3
+PPO_FLOOR_TARGET, PPO_SIBLING_TARGET = 0.5, 1.5
+
+
+def speed_targets(
+    results: dict, floors: tuple[float, ...], has_baseline: bool
+) -> list[tuple[str, str, str, bool]]:
+    """(target, script, measured value, met) for each target the measurements can check; the
+    SAC speed-up only with a baseline. floors as in format_speed."""
+    floor, _, stock_floor = floors
+    sac, ppo = SPEED_SCRIPTS["cartpole"][0], SPEED_SCRIPTS["crossing"][0]
+    rows = []
+    if has_baseline:
+        speedup = results[sac, "baseline"]["ms_per_update"] / results[sac, ""]["ms_per_update"]
+        target = f"speed-up per update over the baseline >= {SAC_SPEEDUP_TARGET}x"
+        rows.append((target, sac, f"{speedup:.2f}x", speedup >= SAC_SPEEDUP_TARGET))
+    for script in SPEED_SCRIPTS["cartpole"][1:]:
+        ratio = results[script, ""]["ms_per_update"] / results[sac, ""]["ms_per_update"]
+        target = f"time per update <= {SAC_SIBLING_TARGET}x SAC's"
+        rows.append((target, script, f"{ratio:.2f}x", ratio <= SAC_SIBLING_TARGET))
+    for name, rate in (("MiniGrid's own env", stock_floor), ("the scripts' env", floor)):
+        for script in SPEED_SCRIPTS["crossing"]:
+            fraction = results[script, ""]["train_sps"] / rate
+            target = f"steps/s >= {PPO_FLOOR_TARGET} of {name}'s random-action rate"
+            rows.append((target, script, f"{fraction:.2f}", fraction >= PPO_FLOOR_TARGET))
+    for script in SPEED_SCRIPTS["crossing"][1:]:
+        ratios = [
+            results[ppo, ""][key] / results[script, ""][key] for key in ("train_sps", "short_sps")
+        ]
+        target = f"time per step <= {PPO_SIBLING_TARGET}x PPO's, random / short episodes"
+        measured = f"{ratios[0]:.2f}x / {ratios[1]:.2f}x"
+        rows.append((target, script, measured, max(ratios) <= PPO_SIBLING_TARGET))
+    return rows
 
 
 def code_version_of_tree() -> str:

@@ -1072,6 +1072,69 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     assert "MiniGrid's own crossing env" in text and "2500 steps/s" in text
 
 
+def test_speed_targets_are_checked_on_the_measurements(tmp_path):
+    """The Targets section: each target's measured value, recomputed here, and whether it is met;
+    a value exactly at a target's bound meets it."""
+    ms = {"sac_continuous_cartpole.py": (15.0, 10.0), "dbc_sac.py": (30.0, 13.0)}
+    ms["deeps_sac.py"] = (30.0, 14.0)
+    results = {}
+    for script, (old, new) in ms.items():
+        results[script, "baseline"] = {"ms_per_update": old, "flops": 1e9}
+        results[script, ""] = {"ms_per_update": new, "flops": 1e9}
+    sps = {"ppo_crossing.py": (3000.0, 2000.0), "rapid_ppo.py": (2000.0, 1000.0)}
+    sps |= {"dbc_ppo_crossing.py": (2400.0, 1600.0), "deeps_ppo_crossing.py": (1000.0, 1500.0)}
+    for script, (train, short) in sps.items():
+        for version in ("baseline", ""):
+            results[script, version] = {"train_sps": train, "short_sps": short}
+    cmd = benchmark.Speed(root=str(tmp_path), baseline="abc123")
+    text = benchmark.format_speed(cmd, results, 100e9, (8000.0, 4000.0, 2500.0))
+    rows = {
+        line
+        for line in text.splitlines()
+        if line.startswith("| ") and ("yes" in line or "no |" in line)
+    }
+    # SAC 15 -> 10 ms: 1.50x, at the bound
+    assert (
+        "| speed-up per update over the baseline >= 1.5x | `sac_continuous_cartpole.py` | 1.50x | yes |"
+        in rows
+    )
+    # DBC 13 / 10 = 1.30x (met), DeePS 14 / 10 = 1.40x (not met)
+    assert "| time per update <= 1.3x SAC's | `dbc_sac.py` | 1.30x | yes |" in rows
+    assert "| time per update <= 1.3x SAC's | `deeps_sac.py` | 1.40x | no |" in rows
+    # PPO 3000 / 2500 = 1.20 of MiniGrid's own env, 3000 / 8000 = 0.38 of the scripts' env
+    assert (
+        "| steps/s >= 0.5 of MiniGrid's own env's random-action rate | `ppo_crossing.py` | 1.20 | yes |"
+        in rows
+    )
+    assert (
+        "| steps/s >= 0.5 of the scripts' env's random-action rate | `ppo_crossing.py` | 0.38 | no |"
+        in rows
+    )
+    # RAPID 3000 / 2000 = 1.50x, 2000 / 1000 = 2.00x: not met (short episodes);
+    # DBC-PPO 1.25x / 1.25x: met; DeePS-PPO 3.00x / 1.33x: not met (random policy)
+    assert (
+        "| time per step <= 1.5x PPO's, random / short episodes | `rapid_ppo.py` | 1.50x / 2.00x | no |"
+        in rows
+    )
+    assert (
+        "| time per step <= 1.5x PPO's, random / short episodes | `dbc_ppo_crossing.py` | 1.25x / 1.25x | yes |"
+        in rows
+    )
+    assert (
+        "| time per step <= 1.5x PPO's, random / short episodes | `deeps_ppo_crossing.py` | 3.00x / 1.33x | no |"
+        in rows
+    )
+    assert len(rows) == 1 + 2 + 8 + 3
+    # without a baseline there is no speed-up to check
+    no_baseline = benchmark.format_speed(
+        benchmark.Speed(root=str(tmp_path)), results, 100e9, (8000.0, 4000.0, 2500.0)
+    )
+    assert (
+        "over the baseline" not in no_baseline
+        and "| time per update <= 1.3x SAC's |" in no_baseline
+    )
+
+
 def test_report_leaves_out_runs_without_a_code_version(tmp_path):
     """Tables rest only on runs whose code is known; the others are named, not tabulated."""
     root = tmp_path / "bench" / "crossing"

@@ -6,6 +6,7 @@ starting over in a clean folder. tests/slurm_integration.sh runs the same agains
 from __future__ import annotations
 
 import json
+import os
 import shlex
 from dataclasses import replace
 
@@ -83,7 +84,13 @@ def test_slurm_options_become_submitit_parameters():
     }
 
 
-def test_slurm_parameters_reach_the_sbatch_script(tmp_path):
+def test_slurm_parameters_reach_the_sbatch_script(tmp_path, monkeypatch):
+    # submitit's Slurm executor wants an `srun` on PATH; writing the script needs no cluster
+    fake_bin = tmp_path / "bin"
+    fake_bin.mkdir()
+    (fake_bin / "srun").write_text("#!/bin/sh\nexit 1\n")
+    (fake_bin / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
     cmd = parse_run(
         "--experiment crossing --slurm-partition gpu --slurm-time 90 --slurm-mem 8G "
         "--slurm-additional account=rl".split()

@@ -729,14 +729,14 @@ def format_table(experiment: str, runs: list[dict]) -> str:
                 else f"{v.mean():.1f} ({v.std():.1f})"
             )
             row.append(f"**{text}**" if np.isclose(v.mean(), best[c]) else text)
-        seeds = sorted({len(cells[m, c]) for c in range(len(columns))})
+        # runs per column, in the columns' order; one number where every column has as many
+        counts = [str(len(cells[m, c])) for c in range(len(columns))]
+        seeds = counts[:1] if len(set(counts)) == 1 else counts
         mine = [r["summary"] for r in runs if r["method"] == m]
         # a diverged run's steps/s is of a shorter run: its initial burst weighs more
         sps = np.mean([s["sps"] for s in mine if not s.get("diverged")] or [s["sps"] for s in mine])
         label = METHODS[experiment][m][0]
-        lines.append(
-            f"| {label} | " + " | ".join(row) + f" | {'/'.join(map(str, seeds))} | {sps:.0f} |"
-        )
+        lines.append(f"| {label} | " + " | ".join(row) + f" | {'/'.join(seeds)} | {sps:.0f} |")
     return "\n".join(lines)
 
 

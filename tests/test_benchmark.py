@@ -1072,6 +1072,24 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     assert "MiniGrid's own crossing env" in text and "2500 steps/s" in text
 
 
+def test_the_seeds_column_counts_runs_per_column_in_order():
+    """seeds: one number where every noise level has as many runs, else the count of each
+    column in the columns' order (a method missing at a level counts 0 there)."""
+
+    def run(method, noise, seed):
+        summary = {"metrics": {"final_eval_return": 10.0 * seed}, "sps": 10.0}
+        return {"method": method, "noise": noise, "summary": summary}
+
+    runs = [run("sac", 0.0, k) for k in (1, 2, 3)] + [run("sac", 1.0, 1)]
+    runs += [run("dbc", n, k) for n in (0.0, 1.0) for k in (1, 2)]
+    text = benchmark.format_table("sparse-cartpole", runs)
+    assert table_row(text, "SAC")[-2] == "3/1"
+    assert table_row(text, "DBC")[-2] == "2"
+    runs.append(run("deeps", 1.0, 1))
+    text = benchmark.format_table("sparse-cartpole", runs)
+    assert table_row(text, "DeePS")[-2] == "0/1"
+
+
 def test_speed_targets_are_checked_on_the_measurements(tmp_path):
     """The Targets section: each target's measured value, recomputed here, and whether it is met;
     a value exactly at a target's bound meets it."""

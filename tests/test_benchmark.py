@@ -1106,11 +1106,8 @@ def test_speed_targets_are_checked_on_the_measurements(tmp_path):
             results[script, version] = {"train_sps": train, "short_sps": short}
     cmd = benchmark.Speed(root=str(tmp_path), baseline="abc123")
     text = benchmark.format_speed(cmd, results, 100e9, (8000.0, 4000.0, 2500.0))
-    rows = {
-        line
-        for line in text.splitlines()
-        if line.startswith("| ") and ("yes" in line or "no |" in line)
-    }
+    targets = text.split("## Targets", 1)[1].splitlines()
+    rows = {line for line in targets if line.startswith("| ") and not line.startswith("| target")}
     # SAC 15 -> 10 ms: 1.50x, at the bound
     assert (
         "| speed-up per update over the baseline >= 1.5x | `sac_continuous_cartpole.py` | 1.50x | yes |"

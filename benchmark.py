@@ -1878,7 +1878,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "",
         "## Targets",
         "",
-        "The speed issue's targets, checked on the figures above. The PPO family's floor is given",
+        "The project's speed targets, checked on the figures above. The PPO family's floor is given",
         "against both envs: MiniGrid's own (the target's wording) and the scripts' numpy view.",
         "",
         "| target | script | measured | met |",
@@ -1889,7 +1889,7 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
     return "\n".join(lines) + "\n"
 
 
-# The speed issue's targets: SAC 1.5x faster per update than the baseline, DBC and DeePS at most
+# The project's speed targets: SAC 1.5x faster per update than the baseline, DBC and DeePS at most
 # 1.3x SAC per update, the PPO family at least half the env's random-action rate, and RAPID,
 # DBC-PPO and DeePS-PPO at most 1.5x PPO per step with random and with trained-length episodes.
 SAC_SPEEDUP_TARGET, SAC_SIBLING_TARGET = 1.5, 1.3

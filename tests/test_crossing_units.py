@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import copy
 import math
-import time
+import sys
 from collections import Counter, defaultdict
 from dataclasses import replace
 
@@ -516,33 +516,52 @@ def test_observation_ids_are_stable_and_distinct(module):
     assert buf.observation_ids(changed)[0] not in ids
 
 
+def python_lines_executed(fn) -> int:
+    """How many lines of Python code fn() executes, in every function it calls (sys.settrace's
+    "line" events). Work done inside numpy's C loops executes no Python line."""
+    count = 0
+
+    def tracer(frame, event, arg):
+        nonlocal count
+        count += event == "line"
+        return tracer
+
+    sys.settrace(tracer)
+    try:
+        fn()
+    finally:
+        sys.settrace(None)
+    return count
+
+
 @by_name(RANKING_MODULES)
-def test_insert_time_into_a_full_buffer(module):
+def test_insert_into_a_full_buffer_is_vectorized(module):
     """One insert (a 324-step episode) into a full 10,000-row buffer of real crossing
-    observations stays vectorized (SPEC 7): its median time (about 0.4 ms here) is below 5 ms,
-    what a bare Python loop over the 10,000 rows' counts already costs on the same machine."""
+    observations recomputes every row's score in numpy (SPEC 7): it executes the same number of
+    Python lines as an insert into a 1,000-row buffer, give or take a few, and far fewer than
+    the buffer's 10,000 rows. A Python loop over the rows (or over the counts) would execute
+    at least one line per row. Counting lines, not timing, makes the check independent of the
+    machine and of what else runs on it."""
     obs = crossing_observations(3000, seed=4)
-    rng = np.random.default_rng(5)
-    buf = module.RankingBuffer(10_000, envs.CROSSING_OBS_DIM, COEFS)
 
-    def random_episode(length: int = 324):
-        start = int(rng.integers(0, len(obs) - length))
-        return obs[start : start + length], rng.integers(0, NUM_ACTIONS, size=length)
+    def lines_of_one_insert(capacity: int) -> int:
+        rng = np.random.default_rng(5)
+        buf = module.RankingBuffer(capacity, envs.CROSSING_OBS_DIM, COEFS)
 
-    while len(buf) < 10_000:
-        buf.insert(*random_episode(), float(rng.uniform()))
-    times = []
-    for _ in range(5):
+        def random_episode(length: int = 324):
+            start = int(rng.integers(0, len(obs) - length))
+            return obs[start : start + length], rng.integers(0, NUM_ACTIONS, size=length)
+
+        while len(buf) < capacity:
+            buf.insert(*random_episode(), float(rng.uniform()))
         rows, actions = random_episode()
-        start = time.perf_counter()
-        buf.insert(rows, actions, float(rng.uniform()))
-        times.append(time.perf_counter() - start)
-    assert len(buf) == 10_000
-    assert np.median(times) < 5e-3, times
-    print(
-        f"\n{module.__name__}.RankingBuffer.insert into a full 10,000-row buffer: "
-        f"median {1e3 * np.median(times):.2f} ms, max {1e3 * max(times):.2f} ms"
-    )
+        lines = python_lines_executed(lambda: buf.insert(rows, actions, float(rng.uniform())))
+        assert len(buf) == capacity
+        return lines
+
+    small, full = lines_of_one_insert(1_000), lines_of_one_insert(10_000)
+    assert full < 2_000, full  # 324 observation ids, then numpy: not one line per row
+    assert abs(full - small) <= 50, (small, full)
 
 
 @by_name(RANKING_MODULES)

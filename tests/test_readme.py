@@ -37,13 +37,16 @@ def test_readme_is_a_front_page():
             assert (ROOT / target).exists(), target
 
 
+TEST_COMMAND = "python -m pytest -n 2 --dist loadfile"
+
+
 def test_quick_start_commands():
     assert 'pip install -e ".[dev]"' in README
     assert "python deeps_sac.py --noise 0.1 --seed 3" in README
-    assert "python -m pytest" in README
+    assert TEST_COMMAND in README
 
 
 def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text()
     assert 'pip install --quiet -e ".[dev]"' in ci
-    assert "python -m pytest" in ci
+    assert f"{TEST_COMMAND}\n" in ci

@@ -34,7 +34,10 @@ import rapid_ppo
 torch.set_num_threads(1)
 
 MODULES = {PPO: ppo_crossing, RAPID: rapid_ppo, DBC: dbc_ppo_crossing, DEEPS: deeps_ppo_crossing}
-NUM_STEPS, EVAL_FREQUENCY, SWITCH, UNSEEN_EVAL_FREQUENCY = 64, 256, 512, 384
+# The unseen evaluation (32 layouts, 324-step episodes for an untrained policy) costs most of a
+# tiny run: at 640 the 1,024-step runs evaluate at 640 and at their end, the 512-step runs at
+# their end only.
+NUM_STEPS, EVAL_FREQUENCY, SWITCH, UNSEEN_EVAL_FREQUENCY = 64, 256, 512, 640
 BASE_ARGS = [
     "--num-steps",
     str(NUM_STEPS),
@@ -318,7 +321,7 @@ def test_unseen_layout_evaluation(crossing_runs, config):
     script, total, _ = CONFIGS[config]
     run = crossing_runs(config)
     unseen_steps = [s for s in iteration_steps(total) if s % UNSEEN_EVAL_FREQUENCY < NUM_STEPS]
-    if unseen_steps[-1] != total:
+    if not unseen_steps or unseen_steps[-1] != total:
         unseen_steps.append(total)
     for tag in ("eval/unseen_return", "eval/unseen_return_greedy"):
         assert steps_of(run.scalars, tag) == unseen_steps, tag

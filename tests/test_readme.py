@@ -8,6 +8,8 @@ from conftest import args_docstrings, help_text, squash
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
+# The suite's command, the same in the README and in CI.
+TEST_COMMAND = "python -m pytest -n 2 --dist loadfile"
 SCRIPTS = [
     "sac_continuous_cartpole",
     "dbc_sac",
@@ -35,9 +37,6 @@ def test_readme_is_a_front_page():
     for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", README):
         if not target.startswith("http"):
             assert (ROOT / target).exists(), target
-
-
-TEST_COMMAND = "python -m pytest -n 2 --dist loadfile"
 
 
 def test_quick_start_commands():

@@ -1201,6 +1201,27 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
     plt.close(fig)
 
 
+def format_frontier_runs(runs: list[dict]) -> str:
+    """One row per run: final return, the best evaluation and its step, and the first
+    evaluation at or above 190, so that a run that learned and then collapsed reads apart from
+    one that never learned."""
+    order = list(METHODS["noise-frontier"])
+    rows = [
+        "| method | sigma | seed | final | best (step) | first ≥ 190 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in sorted(runs, key=lambda r: (order.index(r["method"]), r["noise"], r["seed"])):
+        curve = r["summary"]["eval_curve"]
+        best_step, best = max(curve, key=lambda point: (point[1], -point[0]))
+        first = next((f"{step:,}" for step, value in curve if value >= 190), "never")
+        final = r["summary"]["metrics"]["final_eval_return"]
+        rows.append(
+            f"| {METHODS['noise-frontier'][r['method']][0]} | {r['noise']:g} | {r['seed']} | "
+            f"{final:.1f} | {best:.1f} ({best_step:,}) | {first} |"
+        )
+    return "\n".join(rows)
+
+
 def known_code(run: dict) -> bool:
     """Whether the run's summary.json names the clean commit that made it (no "-dirty")."""
     version = run["summary"].get("code_version")
@@ -1365,7 +1386,16 @@ def write_report(
             diverged_note,
             f"![curves]({out_png.name})",
         ]
-        + ([f"![frontier]({experiment}-frontier.png)"] if experiment == "noise-frontier" else [])
+        + (
+            [
+                f"![frontier]({experiment}-frontier.png)",
+                "Each run's evaluations (final, best and the step it came at, and the first "
+                "evaluation at or above 190):",
+                format_frontier_runs(runs),
+            ]
+            if experiment == "noise-frontier"
+            else []
+        )
         + statistics_sections(experiment, runs, out_profile)
         + (
             [

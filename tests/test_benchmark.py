@@ -1040,6 +1040,32 @@ def test_noise_frontier_report_plots_return_against_noise(tmp_path):
     assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000
 
 
+def test_noise_frontier_report_lists_each_runs_best_and_first_190(tmp_path):
+    """A run that learns and collapses (best 189.4 at 12,000, final 9.7) reads apart from one
+    that reaches 190 (first at 6,000, the earlier of two 200s as its best's step)."""
+    curves = {
+        ("sac-alpha1", 2.0, 1): [[2000, 40.2], [12000, 189.4], [14000, 181.5], [50000, 9.7]],
+        ("deeps", 2.0, 2): [[2000, 6.0], [4000, 150.0], [6000, 200.0], [8000, 200.0]],
+    }
+    for (method, noise, seed), curve in curves.items():
+        summary = {
+            "metrics": {"final_eval_return": curve[-1][1]},
+            "eval_curve": curve,
+            "sps": 10.0,
+            "code_version": "abc",
+            "args": {"total_timesteps": 1000},
+        }
+        write_run(
+            tmp_path / "bench", "noise-frontier", f"{method}__noise{noise}__seed{seed}", summary
+        )
+    text = benchmark.write_report(
+        "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
+    ).read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ") and "(" in line]
+    assert "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |" in rows
+    assert "| DeePS | 2 | 2 | 200.0 | 200.0 (6,000) | 6,000 |" in rows
+
+
 @pytest.mark.parametrize("subcommand", ["run", "report", "diagnostics", "speed"])
 def test_help_names_each_value_and_default(subcommand, capsys):
     """`--help` shows a metavar and a meaning for every flag, never tyro's `{None}|` type."""

@@ -1169,7 +1169,8 @@ def format_layout_success(runs: list[dict]) -> str:
 
 def plot_frontier(runs: list[dict], out_png: Path) -> None:
     """Final evaluation return against the noise sigma, one line per method (mean and each seed's
-    run); the 32-dimension methods are single points at their sigma."""
+    run), with the mean best evaluation dashed; the 32-dimension methods are single points at
+    their sigma."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1186,13 +1187,20 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
             [r["summary"]["metrics"]["final_eval_return"] for r in mine if r["noise"] == n]
             for n in noises
         ]
+        bests = [
+            [max(v for _, v in r["summary"]["eval_curve"]) for r in mine if r["noise"] == n]
+            for n in noises
+        ]
         marker = "s" if m.endswith("-32d") else "o"
         ax.plot(noises, [np.mean(f) for f in finals], marker=marker, color=colors[m], label=label)
+        # The best evaluation beside the final one: a run that learned and then collapsed
+        # reads apart from one that never learned.
+        ax.plot(noises, [np.mean(b) for b in bests], ls="--", lw=0.8, color=colors[m], alpha=0.6)
         for n, f in zip(noises, finals):
             ax.scatter([n] * len(f), f, color=colors[m], alpha=0.3, s=12, marker=marker)
     ax.set_xscale("log", base=2)
     ax.set_xlabel("noise sigma (8 noise dimensions; squares: 32)")
-    ax.set_ylabel("final evaluation return")
+    ax.set_ylabel("final evaluation return (dashed: best)")
     ax.set_ylim(0, 205)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -581,6 +581,18 @@ def test_load_runs_parses_folder_names(experiment, folders, expected, tmp_path):
         assert r["path"].parent == tmp_path / experiment
 
 
+def as_if_committed(run_path: Path) -> dict:
+    """Gives a tiny run made from a checkout with uncommitted .py edits (code_version ending in
+    "-dirty") a clean code_version, as a run from a commit has: the reports read only such runs,
+    and these tests are about the reports, not about the checkout they run in."""
+    summary_path = run_path / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    if str(summary.get("code_version")).endswith("-dirty"):
+        summary["code_version"] = summary["code_version"].removesuffix("-dirty")
+        summary_path.write_text(json.dumps(summary))
+    return summary
+
+
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
     """Two real tiny SAC runs of a randomized-cartpole sweep, plus a DBC run made from the
@@ -588,12 +600,14 @@ def sweep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
     run_dir = tmp / "bench" / "randomized-cartpole"
     sac = [
-        run_tiny(
-            SAC,
-            run_dir,
-            f"sac__noise{NOISE}__seed{seed}",
-            *("--seed", str(seed), "--sparsity", "1.0", "--randomize-rewards"),
-        ).summary
+        as_if_committed(
+            run_tiny(
+                SAC,
+                run_dir,
+                f"sac__noise{NOISE}__seed{seed}",
+                *("--seed", str(seed), "--sparsity", "1.0", "--randomize-rewards"),
+            ).path
+        )
         for seed in (1, 2)
     ]
     dbc_path = run_dir / f"dbc__noise{NOISE}__seed1"
@@ -963,6 +977,7 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     consecutive logged values) beside it, and works from that file once the events are gone."""
     run_dir = tmp_path / "bench" / "sparse-cartpole"
     run = run_tiny(DEEPS, run_dir, f"deeps__noise{NOISE}__seed1", *SMALL_MODEL)
+    as_if_committed(run.path)
     out = benchmark.write_diagnostics_report(
         "sparse-cartpole", str(tmp_path / "bench"), str(tmp_path)
     )

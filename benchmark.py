@@ -1183,14 +1183,9 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
         if not mine:
             continue
         noises = sorted({r["noise"] for r in mine})
-        finals = [
-            [r["summary"]["metrics"]["final_eval_return"] for r in mine if r["noise"] == n]
-            for n in noises
-        ]
-        bests = [
-            [max(v for _, v in r["summary"]["eval_curve"]) for r in mine if r["noise"] == n]
-            for n in noises
-        ]
+        by_noise = [[r for r in mine if r["noise"] == n] for n in noises]
+        finals = [[r["summary"]["metrics"]["final_eval_return"] for r in rs] for rs in by_noise]
+        bests = [[max(v for _, v in r["summary"]["eval_curve"]) for r in rs] for rs in by_noise]
         marker = "s" if m.endswith("-32d") else "o"
         ax.plot(noises, [np.mean(f) for f in finals], marker=marker, color=colors[m], label=label)
         # The best evaluation beside the final one: a run that learned and then collapsed
@@ -1211,17 +1206,17 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
 
 def format_frontier_runs(runs: list[dict]) -> str:
     """One row per run: final return, the best evaluation and its step, and the first
-    evaluation at or above 190, so that a run that learned and then collapsed reads apart from
+    evaluation at or above OPTIMAL_RETURN (190), so that a run that learned and then collapsed reads apart from
     one that never learned."""
     order = list(METHODS["noise-frontier"])
     rows = [
-        "| method | sigma | seed | final | best (step) | first ≥ 190 |",
+        f"| method | sigma | seed | final | best (step) | first ≥ {OPTIMAL_RETURN:g} |",
         "|---|---|---|---|---|---|",
     ]
     for r in sorted(runs, key=lambda r: (order.index(r["method"]), r["noise"], r["seed"])):
         curve = r["summary"]["eval_curve"]
         best_step, best = max(curve, key=lambda point: (point[1], -point[0]))
-        first = next((f"{step:,}" for step, value in curve if value >= 190), "never")
+        first = next((f"{step:,}" for step, value in curve if value >= OPTIMAL_RETURN), "never")
         final = r["summary"]["metrics"]["final_eval_return"]
         rows.append(
             f"| {METHODS['noise-frontier'][r['method']][0]} | {r['noise']:g} | {r['seed']} | "

@@ -1076,7 +1076,8 @@ def test_noise_frontier_report_lists_each_runs_best_and_first_190(tmp_path):
     text = benchmark.write_report(
         "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
     ).read_text()
-    rows = [line for line in text.splitlines() if line.startswith("| ") and "(" in line]
+    rows = text.splitlines()
+    assert "| method | sigma | seed | final | best (step) | first ≥ 190 |" in rows
     assert "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |" in rows
     assert "| DeePS | 2 | 2 | 200.0 | 200.0 (6,000) | 6,000 |" in rows
 

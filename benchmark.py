@@ -1673,11 +1673,33 @@ runpy.run_path(script, run_name="__main__")
 COUNT_FLOPS = (
     _RUN_SCRIPT
     + """
+import json
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
+MATMULS = ("mm", "addmm", "bmm", "baddbmm")
+
+
+class MatmulShapes(TorchDispatchMode):
+    # Counts each matmul call by its op and its tensor arguments' shapes and strides.
+    def __init__(self):
+        super().__init__()
+        self.counts = {}
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.overloadpacket.__name__
+        if name in MATMULS:
+            tensors = [[list(a.shape), list(a.stride())] for a in args if isinstance(a, torch.Tensor)]
+            key = json.dumps([name, tensors])
+            self.counts[key] = self.counts.get(key, 0) + 1
+        return func(*args, **(kwargs or {}))
+
+
 out, sys.argv = sys.argv[2], [script, *sys.argv[3:]]
-with FlopCounterMode(display=False) as counter:
+with FlopCounterMode(display=False) as counter, MatmulShapes() as shapes:
     runpy.run_path(script, run_name="__main__")
-open(out, "w").write(str(counter.get_total_flops()))
+matmuls = [[*json.loads(key), count] for key, count in shapes.counts.items()]
+json.dump({"flops": counter.get_total_flops(), "matmuls": matmuls}, open(out, "w"))
 """
 )
 
@@ -1758,14 +1780,44 @@ def timed_run(cmd: Speed, name: str, command: list[str]) -> dict:
     return json.loads((run_path / "summary.json").read_text())
 
 
-def update_flops(cmd: Speed, script_path: Path, name: str) -> float:
-    """Matmul FLOPs per update of a SAC-family script: a 300-step run (100 random steps, then
-    the 100-update burst and 1 update per step) under torch's FLOP counter, over its updates."""
+def update_matmuls(cmd: Speed, script_path: Path, name: str) -> dict:
+    """Matmul FLOPs per update of a SAC-family script, and the time its matmuls take per update
+    replayed alone (`matmul_time`): a 300-step run (100 random steps, then the 100-update burst
+    and 1 update per step) under torch's FLOP counter, over its updates."""
     out = Path(cmd.root) / f"{name}.flops"
     flags = ["--total-timesteps", "300", "--learning-starts", "100", "--eval-frequency", "300"]
     command = [sys.executable, "-c", COUNT_FLOPS, str(script_path), str(out), *flags]
-    summary = timed_run(cmd, name, command)
-    return float(out.read_text()) / summary["metrics"]["num_updates"]
+    num_updates = timed_run(cmd, name, command)["metrics"]["num_updates"]
+    counted = json.loads(out.read_text())
+    return {
+        "flops": counted["flops"] / num_updates,
+        "matmul_ms": 1e3 * matmul_time(counted["matmuls"]) / num_updates,
+    }
+
+
+def matmul_time(matmuls: list, seconds: float = 0.05) -> float:
+    """Seconds that the recorded matmuls take, each [op, [[shape, stride], ...], count] replayed
+    alone on one torch thread on random tensors of its shapes and strides (cache-warm: at most
+    the time the update spends in them)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    total = 0.0
+    for op, tensors, count in matmuls:
+        args = []
+        for shape, stride in tensors:
+            size = 1 + sum((n - 1) * step for n, step in zip(shape, stride))
+            args.append(torch.randn(size).as_strided(shape, stride))
+        call = getattr(torch.ops.aten, op).default
+        call(*args)  # warm-up
+        calls, start = 0, time.perf_counter()
+        while (elapsed := time.perf_counter() - start) < seconds:
+            call(*args)
+            calls += 1
+        total += count * elapsed / max(calls, 1)
+    torch.set_num_threads(threads)
+    return total
 
 
 def median_timing(timings: list[dict]) -> dict:
@@ -1812,7 +1864,7 @@ def measure_speed(cmd: Speed) -> Path:
                 results[script, version] = median_timing(timings[version])
                 if family == "cartpole" and not version:  # the FLOP-bound fraction: current code
                     stem = f"current__{Path(script).stem}__flops"
-                    results[script, version]["flops"] = update_flops(cmd, folder / script, stem)
+                    results[script, version] |= update_matmuls(cmd, folder / script, stem)
     text = format_speed(cmd, results, rate, (floor, short_floor, stock_floor))
     out = Path(cmd.out_dir) / "speed.md"
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -1864,12 +1916,15 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "Time per update includes the step's env step and action. FLOP-bound: the update's matmul",
         "FLOPs (torch's FLOP counter) at the matmul rate above, as a fraction of the time taken.",
         "FLOPs vs SAC: the least a sibling can cost relative to SAC where matmuls bound the update.",
+        "Matmuls alone: each matmul of the update (and the step's action), with its shapes and",
+        "strides, timed alone on random data, summed per update; their share of the time per",
+        "update bounds what a change that keeps the matmuls can gain: at most 1 / share.",
         "",
     ]
     header = ["script"]
     header += ["ms/update, baseline", "ms/update", "speed-up"] if has_baseline else ["ms/update"]
     header += ["vs SAC", "matmul GFLOP/update", "FLOPs vs SAC", "FLOP-bound ms"]
-    header += ["FLOP-bound fraction"]
+    header += ["FLOP-bound fraction", "matmuls alone, ms", "matmul share"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for script in SPEED_SCRIPTS["cartpole"]:
         new = results[script, ""]
@@ -1881,6 +1936,8 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
             f"{new['flops'] / results[sac, '']['flops']:.2f}x",
             f"{bound_ms:.2f}",
             f"{bound_ms / new['ms_per_update']:.2f}",
+            f"{new['matmul_ms']:.2f}",
+            f"{new['matmul_ms'] / new['ms_per_update']:.2f}",
         ]
         lines.append("| " + " | ".join(row) + " |")
     lines += [

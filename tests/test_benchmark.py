@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import tyro
 from conftest import (
     DEEPS,
@@ -802,11 +803,56 @@ def test_matmul_rate_is_the_flops_of_the_timed_calls(monkeypatch):
     assert rate == pytest.approx(2 * 8 * 4 * 2 * 3 / 2.0)
 
 
+def test_flop_count_program_records_each_matmul_with_its_shapes(tmp_path):
+    """COUNT_FLOPS on a script of two matmuls, one of them on a transposed view and a broadcast
+    bias: torch's FLOP count (2 m k n each) and each call's op, shapes, strides and count."""
+    script = tmp_path / "two_matmuls.py"
+    script.write_text(
+        "import torch\n"
+        "a, b = torch.ones(8, 4), torch.ones(2, 4)\n"
+        "for _ in range(3):\n"
+        "    a @ b.t()\n"
+        "torch.addmm(torch.zeros(2), a, b.t())\n"
+    )
+    out = tmp_path / "counted.json"
+    command = [sys.executable, "-c", benchmark.COUNT_FLOPS, str(script), str(out)]
+    subprocess.run(command, check=True, cwd=tmp_path)
+    counted = json.loads(out.read_text())
+    assert counted["flops"] == 4 * 2 * 8 * 4 * 2
+    assert sorted(counted["matmuls"]) == [
+        ["addmm", [[[2], [1]], [[8, 4], [4, 1]], [[4, 2], [1, 4]]], 1],
+        ["mm", [[[8, 4], [4, 1]], [[4, 2], [1, 4]]], 3],
+    ]
+
+
+def test_matmul_time_is_each_calls_time_times_its_count(monkeypatch):
+    """A fake clock that moves 0.5 s per read times every call at 2/3 s (as in the matmul-rate
+    test: 3 calls in 2 s); 3 + 1 calls replayed on tensors of their recorded shapes and strides
+    (a transposed view, a broadcast bias) take 8/3 s."""
+    replayed = []
+    clock = iter(np.arange(0.0, 1000.0, 0.5))
+    monkeypatch.setattr(benchmark.time, "perf_counter", lambda: next(clock))
+    matmuls = [
+        ["mm", [[[8, 4], [4, 1]], [[4, 2], [1, 4]]], 3],
+        ["addmm", [[[2], [1]], [[8, 4], [4, 1]], [[4, 2], [1, 4]]], 1],
+    ]
+    real_addmm = torch.ops.aten.addmm.default
+
+    def addmm(bias, a, b):
+        replayed.append([(list(t.shape), list(t.stride())) for t in (bias, a, b)])
+        return real_addmm(bias, a, b)
+
+    monkeypatch.setattr(torch.ops.aten.addmm, "default", addmm)
+    assert benchmark.matmul_time(matmuls, seconds=2.0) == pytest.approx(8 / 3)
+    assert replayed[0] == [([2], [1]), ([8, 4], [4, 1]), ([4, 2], [1, 4])]
+
+
 def fake_speed_run(monkeypatch, tmp_path, fake_timed_run, repeats: int) -> str:
-    """results/speed.md of `measure_speed` with the timed runs faked (1 GFLOP per update, 100
-    GFLOP/s, random actions at 8,000 steps/s and MiniGrid's own env at 4,000)."""
+    """results/speed.md of `measure_speed` with the timed runs faked (1 GFLOP and 5 ms of matmuls
+    per update, 100 GFLOP/s, random actions at 8,000 steps/s and MiniGrid's own env at 4,000)."""
     monkeypatch.setattr(benchmark, "timed_run", fake_timed_run)
-    monkeypatch.setattr(benchmark, "update_flops", lambda cmd, path, name: 1e9)
+    matmuls = {"flops": 1e9, "matmul_ms": 5.0}
+    monkeypatch.setattr(benchmark, "update_matmuls", lambda cmd, path, name: matmuls)
     monkeypatch.setattr(benchmark, "matmul_rate", lambda: 100e9)
     monkeypatch.setattr(
         benchmark,
@@ -879,8 +925,10 @@ def test_speed_runs_each_script_beside_its_baseline_and_tabulates_ratios(tmp_pat
         assert old[2:] == new[2:]  # the same flags
     deeps = dict(timed)["current__deeps_ppo_crossing"]
     assert deeps[deeps.index("--aggregation-start") + 1] == "20"
-    # dbc_sac: 26 -> 13 ms (2.00x), 13 / 10 ms of SAC = 1.30x; 1 GFLOP at 100 GFLOP/s = 10 ms
-    assert "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 1.00x | 10.00 | 0.77 |" in text
+    # dbc_sac: 26 -> 13 ms (2.00x), 13 / 10 ms of SAC = 1.30x; 1 GFLOP at 100 GFLOP/s = 10 ms;
+    # matmuls alone 5 ms, 0.38 of 13
+    row = "| `dbc_sac.py` | 26.00 | 13.00 | 2.00x | 1.30x | 1.00 | 1.00x | 10.00 | 0.77 | 5.00 | 0.38 |"
+    assert row in text
     # rapid: 1800 -> 3600 steps/s; 3600 / 8000 = 0.45 of the env, 3600 / 4000 = 0.90 of the
     # stock env; PPO 4000 / 3600 = 1.11x; short episodes: half of each
     row = "| `rapid_ppo.py` | 1800 | 3600 | 2.00x | 0.45 | 0.90 | 1.11x | 1800 | 0.23 | 1.11x |"
@@ -1095,7 +1143,11 @@ def test_help_names_each_value_and_default(subcommand, capsys):
 def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     """Without --baseline: one measurement column per family, ratios to the family's base."""
     results = {
-        (script, ""): {"ms_per_update": 10.0 * (i + 1), "flops": 5e8 * (1 + i / 4)}
+        (script, ""): {
+            "ms_per_update": 10.0 * (i + 1),
+            "flops": 5e8 * (1 + i / 4),
+            "matmul_ms": 4.0 * (i + 1) ** 2,
+        }
         for i, script in enumerate(benchmark.SPEED_SCRIPTS["cartpole"])
     }
     results |= {
@@ -1106,8 +1158,8 @@ def test_speed_table_without_a_baseline_has_no_baseline_columns(tmp_path):
     text = benchmark.format_speed(cmd, results, 100e9, (8000.0, 4000.0, 2500.0))
     assert "baseline" not in text and "speed-up" not in text
     # dbc_sac: 20 ms, 2.00x SAC's 10 ms; 0.625 GFLOP (1.25x SAC's 0.5) at 100 GFLOP/s = 6.25 ms,
-    # 0.31 of 20
-    assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.62 | 1.25x | 6.25 | 0.31 |" in text
+    # 0.31 of 20; matmuls alone 16 ms, 0.80 of 20
+    assert "| `dbc_sac.py` | 20.00 | 2.00x | 0.62 | 1.25x | 6.25 | 0.31 | 16.00 | 0.80 |" in text
     # rapid: 2000 steps/s = 0.25 of 8000 and 0.80 of the stock env's 2500, 2.00x PPO's time per
     # step; short: 1000 of 4000
     assert "| `rapid_ppo.py` | 2000 | 0.25 | 0.80 | 2.00x | 1000 | 0.25 | 2.00x |" in text
@@ -1139,8 +1191,8 @@ def test_speed_targets_are_checked_on_the_measurements(tmp_path):
     ms["deeps_sac.py"] = (30.0, 14.0)
     results = {}
     for script, (old, new) in ms.items():
-        results[script, "baseline"] = {"ms_per_update": old, "flops": 1e9}
-        results[script, ""] = {"ms_per_update": new, "flops": 1e9}
+        results[script, "baseline"] = {"ms_per_update": old, "flops": 1e9, "matmul_ms": 1.0}
+        results[script, ""] = {"ms_per_update": new, "flops": 1e9, "matmul_ms": 1.0}
     sps = {"ppo_crossing.py": (3000.0, 2000.0), "rapid_ppo.py": (2000.0, 1000.0)}
     sps |= {"dbc_ppo_crossing.py": (2400.0, 1600.0), "deeps_ppo_crossing.py": (1000.0, 1500.0)}
     for script, (train, short) in sps.items():

@@ -1491,23 +1491,60 @@ def format_diagnostics(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_diagnostics(runs: list[dict], out_png: Path) -> None:
-    """One column per run: gradient norms per term (log scale), then learned distance, target,
-    policy distance and embedding spread, over training."""
+def diagnostics_cells(experiment: str, runs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The runs grouped by (method, noise) in the tables' order, each group's title and its runs
+    by seed."""
+    cells = []
+    for method, (label, _, _) in METHODS[experiment].items():
+        points = {(r["noise"], r.get("steps")) for r in runs if r["method"] == method}
+        for noise, steps in sorted(points, key=lambda p: (p[0] or 0.0, p[1] or 0)):
+            group = [
+                r
+                for r in runs
+                if (r["method"], r["noise"], r.get("steps")) == (method, noise, steps)
+            ]
+            group.sort(key=lambda r: r["seed"] or 0)
+            title = label if noise is None else f"{label}, σ = {noise:g}"
+            title += f", {steps:,} steps" if steps else ""
+            seeds = ", ".join(str(r["seed"]) for r in group)
+            cells.append((f"{title} (seed{'s' if len(group) > 1 else ''} {seeds})", group))
+    return cells
+
+
+DIAGNOSTICS_COLUMNS = 4  # cells per row of the diagnostics plot
+
+
+def diagnostics_figure(experiment: str, runs: list[dict]):
+    """One cell per (method, noise), DIAGNOSTICS_COLUMNS to a row: gradient norms per term (log
+    scale) above, learned distance, target, policy or reward distance and embedding spread
+    below, over training; one line per seed, one colour per quantity."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = [load_diagnostics_curve(r) for r in runs]
-    fig, axes = plt.subplots(2, len(runs), figsize=(4 * len(runs), 6), squeeze=False)
-    for col, (run, curve) in enumerate(zip(runs, curves)):
-        top, bottom = axes[0][col], axes[1][col]
-        for tag, points in sorted(curve.items()):
+    cells = diagnostics_cells(experiment, runs)
+    curves = {id(r): load_diagnostics_curve(r) for r in runs}
+    tags = sorted({tag for curve in curves.values() for tag in curve})
+    colours = {tag: f"C{i % 10}" for i, tag in enumerate(tags)}
+    columns = min(DIAGNOSTICS_COLUMNS, len(cells))
+    rows = -(-len(cells) // columns)
+    fig, axes = plt.subplots(2 * rows, columns, figsize=(4.5 * columns, 6 * rows), squeeze=False)
+    for i in range(len(cells), rows * columns):  # the last row's empty places
+        row, col = divmod(i, columns)
+        axes[2 * row][col].axis("off")
+        axes[2 * row + 1][col].axis("off")
+    for i, (title, group) in enumerate(cells):
+        row, col = divmod(i, columns)
+        top, bottom = axes[2 * row][col], axes[2 * row + 1][col]
+        for tag in tags:
             ax = top if tag.startswith("grad_norms/") else bottom
-            ax.plot(points[:, 0], points[:, 1], label=tag.split("/", 1)[1], linewidth=1)
+            for k, run in enumerate(r for r in group if tag in curves[id(r)]):
+                points = curves[id(run)][tag]
+                label = tag.split("/", 1)[1] if k == 0 else None
+                ax.plot(points[:, 0], points[:, 1], color=colours[tag], label=label, linewidth=0.8)
         top.set_yscale("log")
-        top.set_title(run["path"].name, fontsize=8)
+        top.set_title(title, fontsize=8)
         top.set_ylabel("gradient norm on the encoder")
         bottom.set_ylabel("batch mean")
         bottom.set_xlabel("environment steps")
@@ -1515,6 +1552,14 @@ def plot_diagnostics(runs: list[dict], out_png: Path) -> None:
             if ax.lines:
                 ax.legend(fontsize=6)
     fig.tight_layout()
+    return fig
+
+
+def plot_diagnostics(experiment: str, runs: list[dict], out_png: Path) -> None:
+    """diagnostics_figure saved to out_png."""
+    import matplotlib.pyplot as plt
+
+    fig = diagnostics_figure(experiment, runs)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
@@ -1531,7 +1576,7 @@ def write_diagnostics_report(
         raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
     out_md = Path(out_dir) / f"{experiment}-metric.md"
     out_png = out_md.with_suffix(".png")
-    plot_diagnostics(runs, out_png)
+    plot_diagnostics(experiment, runs, out_png)
     text = "\n\n".join(
         [
             f"# {experiment}: the metric's diagnostics",

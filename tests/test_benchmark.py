@@ -1056,6 +1056,51 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     assert (tmp_path / "sparse-cartpole-metric.png").stat().st_size > 5_000
 
 
+def test_diagnostics_plot_has_one_cell_per_method_and_noise_four_to_a_row(tmp_path):
+    """Five (method, noise) cells from seven runs: the seeds of a cell share its panels, cells
+    come in the tables' order, and the plot wraps after four cells (2 rows of cells, each 4.5 x
+    6 inches at 110 dpi), so its width does not grow with the number of runs."""
+    runs = []
+    for method, noise, seed in [
+        ("deeps", 1.0, 2),
+        ("dbc", 0.0, 1),
+        ("deeps", 1.0, 1),
+        ("deeps", 0.5, 1),
+        ("deeps-model-only", 1.0, 1),
+        ("dbc", 0.5, 1),
+        ("dbc", 0.5, 3),
+    ]:
+        path = tmp_path / f"{method}__noise{noise}__seed{seed}"
+        path.mkdir()
+        curve = {"grad_norms/deeps_loss": [[100, 1.0], [200, 0.5]], "metric/target": [[100, 0.2]]}
+        (path / benchmark.CURVE_FILE).write_text(json.dumps(curve))
+        runs.append({"method": method, "noise": noise, "seed": seed, "steps": None, "path": path})
+    cells = benchmark.diagnostics_cells("sparse-cartpole", runs)
+    assert [title for title, _ in cells] == [
+        "DBC, σ = 0 (seed 1)",
+        "DBC, σ = 0.5 (seeds 1, 3)",
+        "DeePS, σ = 0.5 (seed 1)",
+        "DeePS, σ = 1 (seeds 1, 2)",
+        "DeePS, model only, σ = 1 (seed 1)",
+    ]
+    assert [r["seed"] for r in cells[3][1]] == [1, 2]
+    # the second row of cells has one cell: its two panels drawn, the three places beside it empty
+    fig = benchmark.diagnostics_figure("sparse-cartpole", runs)
+    shown = [[ax.axison for ax in fig.axes[row * 4 : row * 4 + 4]] for row in range(4)]
+    assert shown == [
+        [True] * 4,
+        [True] * 4,
+        [True, False, False, False],
+        [True, False, False, False],
+    ]
+    top = fig.axes[3]  # the 4th cell's gradient norms: one line per seed
+    assert top.get_title() == "DeePS, σ = 1 (seeds 1, 2)" and len(top.lines) == 2
+    out = tmp_path / "plot.png"
+    benchmark.plot_diagnostics("sparse-cartpole", runs, out)
+    width, height = int.from_bytes(out.read_bytes()[16:20]), int.from_bytes(out.read_bytes()[20:24])
+    assert (width, height) == (round(4 * 4.5 * 110), 2 * 6 * 110)
+
+
 def test_noise_frontier_shares_its_sigma_1_points_with_the_sparse_cartpole(tmp_path):
     """The shared points run once, in sparse-cartpole's folder, with sparse-cartpole's command;
     the noise-frontier report reads them there, and none of sparse-cartpole's own points."""

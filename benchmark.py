@@ -1422,19 +1422,23 @@ def write_report(
 # ---------------------------------------------------------------------------------------------
 
 DIAGNOSTIC_PREFIXES = ("grad_norms/", "metric/")
+# Kept in the saved curve too (not plotted): the SAC family's temperature and the encoder's
+# output norm, which the results quote.
+TRAINING_TAGS = ("losses/alpha", "charts/latent_norm")
 CURVE_FILE = "diagnostics_curve.json"
 
 
 def diagnostics_curve(run_path: Path, points: int = 100) -> dict[str, list[list[float]]]:
-    """Each diagnostic tag of a run's event file as at most `points` [step, median] pairs: the
-    median of consecutive logged values, so a curve fits in a small file beside summary.json."""
+    """Each diagnostic tag (and TRAINING_TAGS) of a run's event file as at most `points` [step,
+    median] pairs: the median of consecutive logged values, so a curve fits in a small file
+    beside summary.json."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(str(run_path), size_guidance={"scalars": 0})
     acc.Reload()
     curves = {}
     for tag in acc.Tags()["scalars"]:
-        if not tag.startswith(DIAGNOSTIC_PREFIXES):
+        if not tag.startswith(DIAGNOSTIC_PREFIXES) and tag not in TRAINING_TAGS:
             continue
         events = acc.Scalars(tag)
         chunks = np.array_split(np.arange(len(events)), min(points, len(events)))
@@ -1526,6 +1530,7 @@ def diagnostics_figure(experiment: str, runs: list[dict]):
     cells = diagnostics_cells(experiment, runs)
     curves = {id(r): load_diagnostics_curve(r) for r in runs}
     tags = sorted({tag for curve in curves.values() for tag in curve})
+    tags = [tag for tag in tags if tag.startswith(DIAGNOSTIC_PREFIXES)]
     colours = {tag: f"C{i % 10}" for i, tag in enumerate(tags)}
     columns = min(DIAGNOSTICS_COLUMNS, len(cells))
     rows = -(-len(cells) // columns)
@@ -1568,10 +1573,12 @@ def plot_diagnostics(experiment: str, runs: list[dict], out_png: Path) -> None:
 def write_diagnostics_report(
     experiment: str, root: str = "bench_runs", out_dir: str = "results"
 ) -> Path:
-    """results/<experiment>-metric.md and .png: the diagnostics of every run that has them."""
-    runs = [
-        r for r in load_runs(experiment, root) if r["summary"].get("diagnostics") and known_code(r)
-    ]
+    """results/<experiment>-metric.md and .png: the diagnostics of every run that has them. Every
+    versioned run with an event file (SAC's too) gets its curve saved beside its summary.json."""
+    versioned = [r for r in load_runs(experiment, root) if known_code(r)]
+    for run in versioned:
+        load_diagnostics_curve(run)  # saves the curve while the event file is there
+    runs = [r for r in versioned if r["summary"].get("diagnostics")]
     if not runs:
         raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
     out_md = Path(out_dir) / f"{experiment}-metric.md"

@@ -1022,10 +1022,13 @@ def test_main_rejects_no_workers(workers, capsys, tmp_path):
 
 def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     """`diagnostics` tabulates summary.json's medians, saves each run's curve (medians of
-    consecutive logged values) beside it, and works from that file once the events are gone."""
+    consecutive logged values, alpha and phi's norm included) beside it, SAC's too though SAC
+    has no diagnostics to tabulate, and works from that file once the events are gone."""
     run_dir = tmp_path / "bench" / "sparse-cartpole"
     run = run_tiny(DEEPS, run_dir, f"deeps__noise{NOISE}__seed1", *SMALL_MODEL)
+    sac = run_tiny(SAC, run_dir, f"sac__noise{NOISE}__seed1")
     as_if_committed(run.path)
+    as_if_committed(sac.path)
     out = benchmark.write_diagnostics_report(
         "sparse-cartpole", str(tmp_path / "bench"), str(tmp_path)
     )
@@ -1049,6 +1052,14 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     chunks = np.array_split(np.array(logged), len(saved["metric/target"]))
     expected_curve = [[c[-1][0], np.median(c[:, 1])] for c in chunks]
     np.testing.assert_allclose(saved["metric/target"], expected_curve, rtol=1e-6)
+    for path in (run.path, sac.path):
+        saved = json.loads((path / benchmark.CURVE_FILE).read_text())
+        for tag in benchmark.TRAINING_TAGS:
+            logged = np.array(read_scalars(path)[tag])
+            tag_chunks = np.array_split(logged, len(saved[tag]))
+            tag_curve = [[c[-1][0], np.median(c[:, 1])] for c in tag_chunks]
+            np.testing.assert_allclose(saved[tag], tag_curve, rtol=1e-6)
+    assert f"sac__noise{NOISE}__seed1" not in out.read_text()
     for event_file in run.path.glob("events.out.tfevents.*"):
         event_file.unlink()
     reloaded = benchmark.load_diagnostics_curve({"path": run.path})

@@ -1518,17 +1518,18 @@ def diagnostics_cells(experiment: str, runs: list[dict]) -> list[tuple[str, list
 DIAGNOSTICS_COLUMNS = 4  # cells per row of the diagnostics plot
 
 
-def diagnostics_figure(experiment: str, runs: list[dict]):
+def diagnostics_figure(experiment: str, runs: list[dict], curves: Optional[dict] = None):
     """One cell per (method, noise), DIAGNOSTICS_COLUMNS to a row: gradient norms per term (log
     scale) above, learned distance, target, policy or reward distance and embedding spread
-    below, over training; one line per seed, one colour per quantity."""
+    below, over training; one line per seed, one colour per quantity. curves: each run's
+    load_diagnostics_curve by its path, if already read."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     cells = diagnostics_cells(experiment, runs)
-    curves = {id(r): load_diagnostics_curve(r) for r in runs}
+    curves = curves or {r["path"]: load_diagnostics_curve(r) for r in runs}
     tags = sorted({tag for curve in curves.values() for tag in curve})
     tags = [tag for tag in tags if tag.startswith(DIAGNOSTIC_PREFIXES)]
     colours = {tag: f"C{i % 10}" for i, tag in enumerate(tags)}
@@ -1544,8 +1545,8 @@ def diagnostics_figure(experiment: str, runs: list[dict]):
         top, bottom = axes[2 * row][col], axes[2 * row + 1][col]
         for tag in tags:
             ax = top if tag.startswith("grad_norms/") else bottom
-            for k, run in enumerate(r for r in group if tag in curves[id(r)]):
-                points = curves[id(run)][tag]
+            for k, run in enumerate(r for r in group if tag in curves[r["path"]]):
+                points = curves[run["path"]][tag]
                 label = tag.split("/", 1)[1] if k == 0 else None
                 ax.plot(points[:, 0], points[:, 1], color=colours[tag], label=label, linewidth=0.8)
         top.set_yscale("log")
@@ -1560,11 +1561,13 @@ def diagnostics_figure(experiment: str, runs: list[dict]):
     return fig
 
 
-def plot_diagnostics(experiment: str, runs: list[dict], out_png: Path) -> None:
+def plot_diagnostics(
+    experiment: str, runs: list[dict], out_png: Path, curves: Optional[dict] = None
+) -> None:
     """diagnostics_figure saved to out_png."""
     import matplotlib.pyplot as plt
 
-    fig = diagnostics_figure(experiment, runs)
+    fig = diagnostics_figure(experiment, runs, curves)
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
@@ -1576,14 +1579,14 @@ def write_diagnostics_report(
     """results/<experiment>-metric.md and .png: the diagnostics of every run that has them. Every
     versioned run with an event file (SAC's too) gets its curve saved beside its summary.json."""
     versioned = [r for r in load_runs(experiment, root) if known_code(r)]
-    for run in versioned:
-        load_diagnostics_curve(run)  # saves the curve while the event file is there
+    # Read (and saved) once per run, while the event file is there; the plot reuses them.
+    curves = {r["path"]: load_diagnostics_curve(r) for r in versioned}
     runs = [r for r in versioned if r["summary"].get("diagnostics")]
     if not runs:
         raise SystemExit(f"error: no run with diagnostics under {Path(root) / experiment}")
     out_md = Path(out_dir) / f"{experiment}-metric.md"
     out_png = out_md.with_suffix(".png")
-    plot_diagnostics(experiment, runs, out_png)
+    plot_diagnostics(experiment, runs, out_png, curves)
     text = "\n\n".join(
         [
             f"# {experiment}: the metric's diagnostics",

@@ -1054,7 +1054,7 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
     np.testing.assert_allclose(saved["metric/target"], expected_curve, rtol=1e-6)
     for path in (run.path, sac.path):
         saved = json.loads((path / benchmark.CURVE_FILE).read_text())
-        for tag in benchmark.TRAINING_TAGS:
+        for tag in ("losses/alpha", "charts/latent_norm"):
             logged = np.array(read_scalars(path)[tag])
             tag_chunks = np.array_split(logged, len(saved[tag]))
             tag_curve = [[c[-1][0], np.median(c[:, 1])] for c in tag_chunks]

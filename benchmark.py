@@ -5,6 +5,10 @@ Experiments (SPEC.md section 10; paper Tables 2, 3 and 5):
                         ablation (none, normalize, normalize+ir), over the noise grid
   randomized-cartpole   SAC, DBC, DeePS with randomized rewards (experiment-2 settings)
   crossing              PPO, RAPID, DBC, DeePS on MiniGrid simple crossing (train / test)
+The project's extensions (not the paper's), sigma in {1, 2, 4} with 8 noise dimensions and
+sigma = 1 with 32:
+  noise-frontier        SAC and DeePS at alpha_0 = 1, and DeePS, on the sparse reward
+  randomized-frontier   SAC, DBC, DeePS with randomized rewards
 
 Usage:
     python benchmark.py run --experiment randomized-cartpole --seeds 2 --workers 2
@@ -46,7 +50,9 @@ import tyro
 from tqdm import tqdm
 
 PROJECT_DIR = Path(__file__).resolve().parent
-Experiment = Literal["sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier"]
+Experiment = Literal[
+    "sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier", "randomized-frontier"
+]
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
 # The project's extension (not the paper's): where on the noise axis each method breaks.
 FRONTIER_NOISE_LEVELS = (1.0, 2.0, 4.0)
@@ -121,18 +127,38 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
         "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
     },
+    # The randomized-reward task of randomized-cartpole on the same axis: where SAC, DBC and
+    # DeePS separate once SAC reaches 200 at every sigma of the paper's grid.
+    "randomized-frontier": {
+        "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
+        "dbc": ("DBC", "dbc_sac.py", RANDOMIZED_FLAGS),
+        "deeps": ("DeePS", "deeps_sac.py", RANDOMIZED_FLAGS),
+        "sac-32d": (
+            "SAC, 32 dims",
+            "sac_continuous_cartpole.py",
+            f"{RANDOMIZED_FLAGS} --noise-dims 32",
+        ),
+        "dbc-32d": ("DBC, 32 dims", "dbc_sac.py", f"{RANDOMIZED_FLAGS} --noise-dims 32"),
+        "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", f"{RANDOMIZED_FLAGS} --noise-dims 32"),
+    },
 }
+# The experiments that lay methods along the noise axis (a frontier plot and a per-run table).
+FRONTIER_EXPERIMENTS = ("noise-frontier", "randomized-frontier")
 
 # Methods that run at some noise levels only (default: every level of the grid).
 METHOD_NOISE_LEVELS = {
-    "noise-frontier": {m: (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")}
+    experiment: {m: (1.0,) for m in METHODS[experiment] if m.endswith("-32d")}
+    for experiment in FRONTIER_EXPERIMENTS
 }
-DEFAULT_NOISE_LEVELS = {"noise-frontier": FRONTIER_NOISE_LEVELS}
+DEFAULT_NOISE_LEVELS = {experiment: FRONTIER_NOISE_LEVELS for experiment in FRONTIER_EXPERIMENTS}
 
-# Points that two experiments share: noise-frontier's methods at sigma = 1 with 8 noise
-# dimensions are sparse-cartpole's (same script, flags and noise, so the same command). They run
-# and are read in sparse-cartpole's folder, once for both.
-SHARED_POINTS = {"noise-frontier": ("sparse-cartpole", (1.0,))}
+# Points that two experiments share: a frontier's methods at sigma = 1 with 8 noise dimensions
+# are those of the paper's grid on the same task (same script, flags and noise, so the same
+# command). They run and are read in that grid's folder, once for both.
+SHARED_POINTS = {
+    "noise-frontier": ("sparse-cartpole", (1.0,)),
+    "randomized-frontier": ("randomized-cartpole", (1.0,)),
+}
 
 
 def shared_with(experiment: str, method: str, noise: Optional[float]) -> Optional[str]:
@@ -154,6 +180,8 @@ PAPER_RESULTS = {
     "train (5 runs; 100 train / 30 test episodes).",
     "noise-frontier": "none: this experiment is the project's extension. The paper's SAC rows "
     "use the initial temperature 0.01; the alpha_0 = 1 rows are a standard SAC's.",
+    "randomized-frontier": "none: this experiment is the project's extension. The paper's "
+    "randomized-reward grid stops at sigma = 1 with 8 noise dimensions.",
 }
 
 
@@ -1167,7 +1195,7 @@ def format_layout_success(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot_frontier(runs: list[dict], out_png: Path) -> None:
+def plot_frontier(experiment: str, runs: list[dict], out_png: Path) -> None:
     """Final evaluation return against the noise sigma, one line per method (mean and each seed's
     run), with the mean best evaluation dashed; the 32-dimension methods are single points at
     their sigma."""
@@ -1177,8 +1205,8 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS["noise-frontier"])}
-    for m, (label, _, _) in METHODS["noise-frontier"].items():
+    colors = {m: f"C{i % 10}" for i, m in enumerate(METHODS[experiment])}
+    for m, (label, _, _) in METHODS[experiment].items():
         mine = [r for r in runs if r["method"] == m]
         if not mine:
             continue
@@ -1204,11 +1232,11 @@ def plot_frontier(runs: list[dict], out_png: Path) -> None:
     plt.close(fig)
 
 
-def format_frontier_runs(runs: list[dict]) -> str:
+def format_frontier_runs(experiment: str, runs: list[dict]) -> str:
     """One row per run: final return, the best evaluation and its step, and the first
     evaluation at or above OPTIMAL_RETURN (190), so that a run that learned and then collapsed reads apart from
     one that never learned."""
-    order = list(METHODS["noise-frontier"])
+    order = list(METHODS[experiment])
     rows = [
         f"| method | sigma | seed | final | best (step) | first ≥ {OPTIMAL_RETURN:g} |",
         "|---|---|---|---|---|---|",
@@ -1219,7 +1247,7 @@ def format_frontier_runs(runs: list[dict]) -> str:
         first = next((f"{step:,}" for step, value in curve if value >= OPTIMAL_RETURN), "never")
         final = r["summary"]["metrics"]["final_eval_return"]
         rows.append(
-            f"| {METHODS['noise-frontier'][r['method']][0]} | {r['noise']:g} | {r['seed']} | "
+            f"| {METHODS[experiment][r['method']][0]} | {r['noise']:g} | {r['seed']} | "
             f"{final:.1f} | {best:.1f} ({best_step:,}) | {first} |"
         )
     return "\n".join(rows)
@@ -1357,8 +1385,8 @@ def write_report(
         return out_md
     plot_curves(experiment, runs, out_png)
     plot_profile(experiment, runs, out_profile)
-    if experiment == "noise-frontier":
-        plot_frontier(runs, out_png.with_name(f"{experiment}-frontier.png"))
+    if experiment in FRONTIER_EXPERIMENTS:
+        plot_frontier(experiment, runs, out_png.with_name(f"{experiment}-frontier.png"))
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -1394,9 +1422,9 @@ def write_report(
                 f"![frontier]({experiment}-frontier.png)",
                 "Each run's evaluations (final, best and the step it came at, and the first "
                 "evaluation at or above 190):",
-                format_frontier_runs(runs),
+                format_frontier_runs(experiment, runs),
             ]
-            if experiment == "noise-frontier"
+            if experiment in FRONTIER_EXPERIMENTS
             else []
         )
         + statistics_sections(experiment, runs, out_profile)

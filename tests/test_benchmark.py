@@ -138,23 +138,49 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
         ),
         "deeps-32d": ("deeps_sac.py", ("--noise-dims", "32"), {"noise_dims": 32}),
     },
+    "randomized-frontier": {
+        "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
+        "dbc": ("dbc_sac.py", tuple(RANDOMIZED), {**RANDOMIZED_ATTRS, "noise_dims": 8}),
+        "deeps": ("deeps_sac.py", tuple(RANDOMIZED), {**RANDOMIZED_ATTRS, "init_alpha": 0.01}),
+        "sac-32d": (
+            "sac_continuous_cartpole.py",
+            (*RANDOMIZED, "--noise-dims", "32"),
+            {**RANDOMIZED_ATTRS, "noise_dims": 32},
+        ),
+        "dbc-32d": (
+            "dbc_sac.py",
+            (*RANDOMIZED, "--noise-dims", "32"),
+            {**RANDOMIZED_ATTRS, "noise_dims": 32},
+        ),
+        "deeps-32d": (
+            "deeps_sac.py",
+            (*RANDOMIZED, "--noise-dims", "32"),
+            {**RANDOMIZED_ATTRS, "noise_dims": 32},
+        ),
+    },
 }
 SETTINGS = {
     "sparse-cartpole": NOISES,
     "randomized-cartpole": NOISES,
     "crossing": (None,),
     "noise-frontier": (1.0, 2.0, 4.0),
+    "randomized-frontier": (1.0, 2.0, 4.0),
 }
-# Methods that run at some settings only: the 32-dimension frontier at sigma = 1.
+# Methods that run at some settings only: the 32-dimension frontiers at sigma = 1.
 ONLY_AT = {
-    ("noise-frontier", m): (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")
+    **{("noise-frontier", m): (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")},
+    **{("randomized-frontier", m): (1.0,) for m in ("sac-32d", "dbc-32d", "deeps-32d")},
 }
 
 
 # noise-frontier's points that are sparse-cartpole's (same script, flags and noise): they run in
 # sparse-cartpole's folder.
 SHARED = {
-    ("noise-frontier", m, 1.0): "sparse-cartpole" for m in ("sac-alpha1", "deeps-alpha1", "deeps")
+    **{
+        ("noise-frontier", m, 1.0): "sparse-cartpole"
+        for m in ("sac-alpha1", "deeps-alpha1", "deeps")
+    },
+    **{("randomized-frontier", m, 1.0): "randomized-cartpole" for m in ("sac", "dbc", "deeps")},
 }
 
 
@@ -1112,27 +1138,28 @@ def test_diagnostics_plot_has_one_cell_per_method_and_noise_four_to_a_row(tmp_pa
     assert (width, height) == (round(4 * 4.5 * 110), 2 * 6 * 110)
 
 
-def test_noise_frontier_shares_its_sigma_1_points_with_the_sparse_cartpole(tmp_path):
-    """The shared points run once, in sparse-cartpole's folder, with sparse-cartpole's command;
-    the noise-frontier report reads them there, and none of sparse-cartpole's own points."""
-    frontier = build_grid("noise-frontier", 1, root=str(tmp_path))
-    sparse = {job.run_path: job for job in build_grid("sparse-cartpole", 1, root=str(tmp_path))}
-    shared = [job for job in frontier if (job.run_path.parent.name == "sparse-cartpole")]
+@pytest.mark.parametrize(
+    "frontier, grid",
+    [("noise-frontier", "sparse-cartpole"), ("randomized-frontier", "randomized-cartpole")],
+)
+def test_a_frontier_shares_its_sigma_1_points_with_the_papers_grid(frontier, grid, tmp_path):
+    """The shared points run once, in the grid's folder, with the grid's command; the frontier's
+    report reads them there, and none of the grid's own points."""
+    jobs = build_grid(frontier, 1, root=str(tmp_path))
+    grid_jobs = {job.run_path: job for job in build_grid(grid, 1, root=str(tmp_path))}
+    shared = [job for job in jobs if (job.run_path.parent.name == grid)]
     assert sorted(job.name for job in shared) == sorted(
-        f"{m}__noise1.0__seed1" for (_, m, _) in SHARED
+        f"{m}__noise1.0__seed1" for (e, m, _) in SHARED if e == frontier
     )
     for job in shared:
-        assert job.command == sparse[job.run_path].command
-    for name in ("deeps__noise1.0__seed1", "deeps__noise0.5__seed1", "sac__noise1.0__seed1"):
-        write_run(tmp_path, "sparse-cartpole", name, {"metrics": {}})
-    write_run(tmp_path, "noise-frontier", "deeps__noise2.0__seed1", {"metrics": {}})
+        assert job.command == grid_jobs[job.run_path].command
+    for name in ("deeps__noise1.0__seed1", "deeps__noise0.5__seed1", "sac__noise0.0__seed1"):
+        write_run(tmp_path, grid, name, {"metrics": {}})
+    write_run(tmp_path, frontier, "deeps__noise2.0__seed1", {"metrics": {}})
     got = sorted(
-        (r["path"].parent.name, r["path"].name) for r in load_runs("noise-frontier", str(tmp_path))
+        (r["path"].parent.name, r["path"].name) for r in load_runs(frontier, str(tmp_path))
     )
-    assert got == [
-        ("noise-frontier", "deeps__noise2.0__seed1"),
-        ("sparse-cartpole", "deeps__noise1.0__seed1"),
-    ]
+    assert got == sorted([(frontier, "deeps__noise2.0__seed1"), (grid, "deeps__noise1.0__seed1")])
 
 
 def test_noise_frontier_report_plots_return_against_noise(tmp_path):
@@ -1184,6 +1211,34 @@ def test_noise_frontier_report_lists_each_runs_best_and_first_190(tmp_path):
     assert "| method | sigma | seed | final | best (step) | first ≥ 190 |" in rows
     assert "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |" in rows
     assert "| DeePS | 2 | 2 | 200.0 | 200.0 (6,000) | 6,000 |" in rows
+
+
+def test_randomized_frontier_report_plots_and_lists_its_own_methods(tmp_path):
+    """The randomized-reward frontier: its rows carry its labels (SAC, DBC, DeePS and their
+    32-dimension runs), its frontier plot is written, and sigma = 1 is read from
+    randomized-cartpole's folder."""
+    curves = {
+        ("randomized-frontier", "sac", 4.0): [[2000, 30.0], [4000, 12.5]],
+        ("randomized-frontier", "dbc-32d", 1.0): [[2000, 8.0], [4000, 191.0]],
+        ("randomized-cartpole", "deeps", 1.0): [[2000, 200.0], [4000, 199.0]],
+    }
+    for (experiment, method, noise), curve in curves.items():
+        summary = {
+            "metrics": {"final_eval_return": curve[-1][1]},
+            "eval_curve": curve,
+            "sps": 10.0,
+            "code_version": "abc",
+            "args": {"total_timesteps": 1000},
+        }
+        write_run(tmp_path / "bench", experiment, f"{method}__noise{noise}__seed1", summary)
+    text = benchmark.write_report(
+        "randomized-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
+    ).read_text()
+    rows = text.splitlines()
+    assert "| SAC | 4 | 1 | 12.5 | 30.0 (2,000) | never |" in rows
+    assert "| DBC, 32 dims | 1 | 1 | 191.0 | 191.0 (4,000) | 4,000 |" in rows
+    assert "| DeePS | 1 | 1 | 199.0 | 200.0 (2,000) | 2,000 |" in rows
+    assert (tmp_path / "randomized-frontier-frontier.png").stat().st_size > 5_000
 
 
 @pytest.mark.parametrize("subcommand", ["run", "report", "diagnostics", "speed"])

@@ -127,19 +127,15 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
         "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
     },
-    # The randomized-reward task of randomized-cartpole on the same axis: where SAC, DBC and
-    # DeePS separate once SAC reaches 200 at every sigma of the paper's grid.
-    "randomized-frontier": {
-        "sac": ("SAC", "sac_continuous_cartpole.py", RANDOMIZED_FLAGS),
-        "dbc": ("DBC", "dbc_sac.py", RANDOMIZED_FLAGS),
-        "deeps": ("DeePS", "deeps_sac.py", RANDOMIZED_FLAGS),
-        "sac-32d": (
-            "SAC, 32 dims",
-            "sac_continuous_cartpole.py",
-            f"{RANDOMIZED_FLAGS} --noise-dims 32",
-        ),
-        "dbc-32d": ("DBC, 32 dims", "dbc_sac.py", f"{RANDOMIZED_FLAGS} --noise-dims 32"),
-        "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", f"{RANDOMIZED_FLAGS} --noise-dims 32"),
+}
+# The randomized-reward task of randomized-cartpole on noise-frontier's axis: where SAC, DBC and
+# DeePS separate once SAC reaches 200 at every sigma of the paper's grid.
+_RANDOMIZED_BASE = {m: METHODS["randomized-cartpole"][m] for m in ("sac", "dbc", "deeps")}
+METHODS["randomized-frontier"] = {
+    **_RANDOMIZED_BASE,
+    **{
+        f"{m}-32d": (f"{label}, 32 dims", script, f"{flags} --noise-dims 32")
+        for m, (label, script, flags) in _RANDOMIZED_BASE.items()
     },
 }
 # The experiments that lay methods along the noise axis (a frontier plot and a per-run table).

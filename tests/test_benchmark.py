@@ -1186,14 +1186,9 @@ def test_noise_frontier_report_plots_return_against_noise(tmp_path):
     assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000
 
 
-def test_noise_frontier_report_lists_each_runs_best_and_first_190(tmp_path):
-    """A run that learns and collapses (best 189.4 at 12,000, final 9.7) reads apart from one
-    that reaches 190 (first at 6,000, the earlier of two 200s as its best's step)."""
-    curves = {
-        ("sac-alpha1", 2.0, 1): [[2000, 40.2], [12000, 189.4], [14000, 181.5], [50000, 9.7]],
-        ("deeps", 2.0, 2): [[2000, 6.0], [4000, 150.0], [6000, 200.0], [8000, 200.0]],
-    }
-    for (method, noise, seed), curve in curves.items():
+def write_curves(root: Path, curves: dict[tuple, list[list[float]]]) -> None:
+    """A versioned run per (experiment, method, noise, seed) whose evaluations are the curve."""
+    for (experiment, method, noise, seed), curve in curves.items():
         summary = {
             "metrics": {"final_eval_return": curve[-1][1]},
             "eval_curve": curve,
@@ -1201,44 +1196,50 @@ def test_noise_frontier_report_lists_each_runs_best_and_first_190(tmp_path):
             "code_version": "abc",
             "args": {"total_timesteps": 1000},
         }
-        write_run(
-            tmp_path / "bench", "noise-frontier", f"{method}__noise{noise}__seed{seed}", summary
-        )
+        write_run(root, experiment, f"{method}__noise{noise}__seed{seed}", summary)
+
+
+FRONTIER_CASES = {
+    # A run that learns and collapses (best 189.4 at 12,000, final 9.7) reads apart from one
+    # that reaches 190 (first at 6,000, the earlier of two 200s as its best's step).
+    "noise-frontier": (
+        {
+            ("noise-frontier", "sac-alpha1", 2.0, 1): [[2000, 40.2], [12000, 189.4], [50000, 9.7]],
+            ("noise-frontier", "deeps", 2.0, 2): [[2000, 6.0], [6000, 200.0], [8000, 200.0]],
+        },
+        [
+            "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |",
+            "| DeePS | 2 | 2 | 200.0 | 200.0 (6,000) | 6,000 |",
+        ],
+    ),
+    # Its own labels (SAC, DBC, DeePS and their 32-dimension runs), and sigma = 1 read from
+    # randomized-cartpole's folder.
+    "randomized-frontier": (
+        {
+            ("randomized-frontier", "sac", 4.0, 1): [[2000, 30.0], [4000, 12.5]],
+            ("randomized-frontier", "dbc-32d", 1.0, 1): [[2000, 8.0], [4000, 191.0]],
+            ("randomized-cartpole", "deeps", 1.0, 1): [[2000, 200.0], [4000, 199.0]],
+        },
+        [
+            "| SAC | 4 | 1 | 12.5 | 30.0 (2,000) | never |",
+            "| DBC, 32 dims | 1 | 1 | 191.0 | 191.0 (4,000) | 4,000 |",
+            "| DeePS | 1 | 1 | 199.0 | 200.0 (2,000) | 2,000 |",
+        ],
+    ),
+}
+
+
+@pytest.mark.parametrize("experiment", list(FRONTIER_CASES))
+def test_a_frontier_report_lists_each_runs_best_and_first_190(experiment, tmp_path):
+    curves, expected_rows = FRONTIER_CASES[experiment]
+    write_curves(tmp_path / "bench", curves)
     text = benchmark.write_report(
-        "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
+        experiment, root=str(tmp_path / "bench"), out_dir=str(tmp_path)
     ).read_text()
     rows = text.splitlines()
     assert "| method | sigma | seed | final | best (step) | first ≥ 190 |" in rows
-    assert "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |" in rows
-    assert "| DeePS | 2 | 2 | 200.0 | 200.0 (6,000) | 6,000 |" in rows
-
-
-def test_randomized_frontier_report_plots_and_lists_its_own_methods(tmp_path):
-    """The randomized-reward frontier: its rows carry its labels (SAC, DBC, DeePS and their
-    32-dimension runs), its frontier plot is written, and sigma = 1 is read from
-    randomized-cartpole's folder."""
-    curves = {
-        ("randomized-frontier", "sac", 4.0): [[2000, 30.0], [4000, 12.5]],
-        ("randomized-frontier", "dbc-32d", 1.0): [[2000, 8.0], [4000, 191.0]],
-        ("randomized-cartpole", "deeps", 1.0): [[2000, 200.0], [4000, 199.0]],
-    }
-    for (experiment, method, noise), curve in curves.items():
-        summary = {
-            "metrics": {"final_eval_return": curve[-1][1]},
-            "eval_curve": curve,
-            "sps": 10.0,
-            "code_version": "abc",
-            "args": {"total_timesteps": 1000},
-        }
-        write_run(tmp_path / "bench", experiment, f"{method}__noise{noise}__seed1", summary)
-    text = benchmark.write_report(
-        "randomized-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
-    ).read_text()
-    rows = text.splitlines()
-    assert "| SAC | 4 | 1 | 12.5 | 30.0 (2,000) | never |" in rows
-    assert "| DBC, 32 dims | 1 | 1 | 191.0 | 191.0 (4,000) | 4,000 |" in rows
-    assert "| DeePS | 1 | 1 | 199.0 | 200.0 (2,000) | 2,000 |" in rows
-    assert (tmp_path / "randomized-frontier-frontier.png").stat().st_size > 5_000
+    assert all(row in rows for row in expected_rows), text
+    assert (tmp_path / f"{experiment}-frontier.png").stat().st_size > 5_000
 
 
 @pytest.mark.parametrize("subcommand", ["run", "report", "diagnostics", "speed"])

@@ -1163,19 +1163,11 @@ def test_a_frontier_shares_its_sigma_1_points_with_the_papers_grid(frontier, gri
 
 
 def test_noise_frontier_report_plots_return_against_noise(tmp_path):
-    root = tmp_path / "bench" / "noise-frontier"
     finals = {("sac-alpha1", 1.0): 200.0, ("sac-alpha1", 4.0): 10.0, ("deeps-32d", 1.0): 150.0}
-    for (method, noise), final in finals.items():
-        folder = root / f"{method}__noise{noise}__seed1"
-        folder.mkdir(parents=True)
-        summary = {
-            "metrics": {"final_eval_return": final},
-            "eval_curve": [[1000, final]],
-            "sps": 10.0,
-            "code_version": "abc",
-            "args": {"total_timesteps": 1000},
-        }
-        (folder / "summary.json").write_text(json.dumps(summary))
+    write_curves(
+        tmp_path / "bench",
+        {("noise-frontier", m, noise, 1): [[1000, final]] for (m, noise), final in finals.items()},
+    )
     out = benchmark.write_report(
         "noise-frontier", root=str(tmp_path / "bench"), out_dir=str(tmp_path)
     )
@@ -1204,8 +1196,18 @@ FRONTIER_CASES = {
     # that reaches 190 (first at 6,000, the earlier of two 200s as its best's step).
     "noise-frontier": (
         {
-            ("noise-frontier", "sac-alpha1", 2.0, 1): [[2000, 40.2], [12000, 189.4], [50000, 9.7]],
-            ("noise-frontier", "deeps", 2.0, 2): [[2000, 6.0], [6000, 200.0], [8000, 200.0]],
+            ("noise-frontier", "sac-alpha1", 2.0, 1): [
+                [2000, 40.2],
+                [12000, 189.4],
+                [14000, 181.5],
+                [50000, 9.7],
+            ],
+            ("noise-frontier", "deeps", 2.0, 2): [
+                [2000, 6.0],
+                [4000, 150.0],
+                [6000, 200.0],
+                [8000, 200.0],
+            ],
         },
         [
             "| SAC, α₀ = 1 | 2 | 1 | 9.7 | 189.4 (12,000) | never |",

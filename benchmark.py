@@ -30,6 +30,7 @@ bands) and `results/<experiment>_profile.png` (performance profiles).
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import os
 import shlex
@@ -1783,8 +1784,25 @@ json.dump({"flops": counter.get_total_flops(), "matmuls": matmuls}, open(out, "w
 )
 
 
+def time_per_call(call: Callable[[], object], seconds: float, blocks: int = 5) -> float:
+    """The least seconds per call of `call` over `blocks` timed blocks of `seconds / blocks`
+    each (at least one call a block). On a shared machine another process's burst slows some
+    blocks; the fastest block is the time the call itself takes."""
+    best = float("inf")
+    for _ in range(blocks):
+        calls, start = 0, time.perf_counter()
+        while True:
+            call()
+            calls += 1
+            if (elapsed := time.perf_counter() - start) >= seconds / blocks:
+                break
+        best = min(best, elapsed / calls)
+    return best
+
+
 def matmul_rate(m: int = 512, k: int = 256, n: int = 256, seconds: float = 2.0) -> float:
-    """FLOP/s of an fp32 (m x k) @ (k x n) matmul on one torch thread (the SAC heads' shape)."""
+    """FLOP/s of an fp32 (m x k) @ (k x n) matmul on one torch thread (the SAC heads' shape),
+    at the fastest of `time_per_call`'s blocks."""
     import torch
 
     threads = torch.get_num_threads()
@@ -1792,12 +1810,9 @@ def matmul_rate(m: int = 512, k: int = 256, n: int = 256, seconds: float = 2.0) 
     a, b = torch.randn(m, k), torch.randn(k, n)
     for _ in range(20):
         a @ b
-    calls, start = 0, time.perf_counter()
-    while (elapsed := time.perf_counter() - start) < seconds:
-        a @ b
-        calls += 1
+    per_call = time_per_call(lambda: a @ b, seconds)
     torch.set_num_threads(threads)
-    return 2 * m * k * n * calls / elapsed
+    return 2 * m * k * n / per_call
 
 
 def random_action_sps(
@@ -1874,10 +1889,10 @@ def update_matmuls(cmd: Speed, script_path: Path, name: str) -> dict:
     }
 
 
-def matmul_time(matmuls: list, seconds: float = 0.05) -> float:
+def matmul_time(matmuls: list, seconds: float = 0.1) -> float:
     """Seconds that the recorded matmuls take, each [op, [[shape, stride], ...], count] replayed
-    alone on one torch thread on random tensors of its shapes and strides (cache-warm: at most
-    the time the update spends in them)."""
+    alone on one torch thread on random tensors of its shapes and strides, at the fastest of
+    `time_per_call`'s blocks (cache-warm: at most the time the update spends in them)."""
     import torch
 
     threads = torch.get_num_threads()
@@ -1890,11 +1905,7 @@ def matmul_time(matmuls: list, seconds: float = 0.05) -> float:
             args.append(torch.randn(size).as_strided(shape, stride))
         call = getattr(torch.ops.aten, op).default
         call(*args)  # warm-up
-        calls, start = 0, time.perf_counter()
-        while (elapsed := time.perf_counter() - start) < seconds:
-            call(*args)
-            calls += 1
-        total += count * elapsed / max(calls, 1)
+        total += count * time_per_call(functools.partial(call, *args), seconds)
     torch.set_num_threads(threads)
     return total
 
@@ -1984,7 +1995,8 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
             else "Each figure is one run: on a shared machine its ratios move by up to about 20%."
         ),
         "",
-        f"- matmul rate, fp32 512x256 @ 256x256 on one thread: {rate / 1e9:.1f} GFLOP/s",
+        "- matmul rate, fp32 512x256 @ 256x256 on one thread (the fastest of five timed blocks):",
+        f"  {rate / 1e9:.1f} GFLOP/s",
         f"- crossing env with random actions (the PPO family's floor): {floor:.0f} steps/s; with",
         f"  episodes cut at {cmd.short_episode_length} steps: {short_floor:.0f} steps/s",
         "- MiniGrid's own crossing env (its `gen_obs`, which `envs.CrossingEnv` replaces with a",
@@ -1996,8 +2008,9 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "FLOPs (torch's FLOP counter) at the matmul rate above, as a fraction of the time taken.",
         "FLOPs vs SAC: the least a sibling can cost relative to SAC where matmuls bound the update.",
         "Matmuls alone: each matmul of the update (and the step's action), with its shapes and",
-        "strides, timed alone on random data, summed per update; their share of the time per",
-        "update bounds what a change that keeps the matmuls can gain: at most 1 / share.",
+        "strides, timed alone on random data (the fastest of five timed blocks, as the matmul",
+        "rate), summed per update; their share of the time per update bounds what a change that",
+        "keeps the matmuls can gain: at most 1 / share.",
         "",
     ]
     header = ["script"]

@@ -1784,7 +1784,10 @@ json.dump({"flops": counter.get_total_flops(), "matmuls": matmuls}, open(out, "w
 )
 
 
-def time_per_call(call: Callable[[], object], seconds: float, blocks: int = 5) -> float:
+TIMED_BLOCKS = 5  # time_per_call's blocks; the fastest one is the figure
+
+
+def time_per_call(call: Callable[[], object], seconds: float, blocks: int = TIMED_BLOCKS) -> float:
     """The least seconds per call of `call` over `blocks` timed blocks of `seconds / blocks`
     each (at least one call a block). On a shared machine another process's burst slows some
     blocks; the fastest block is the time the call itself takes."""
@@ -1995,7 +1998,8 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
             else "Each figure is one run: on a shared machine its ratios move by up to about 20%."
         ),
         "",
-        "- matmul rate, fp32 512x256 @ 256x256 on one thread (the fastest of five timed blocks):",
+        "- matmul rate, fp32 512x256 @ 256x256 on one thread (the fastest of "
+        f"{TIMED_BLOCKS} timed blocks):",
         f"  {rate / 1e9:.1f} GFLOP/s",
         f"- crossing env with random actions (the PPO family's floor): {floor:.0f} steps/s; with",
         f"  episodes cut at {cmd.short_episode_length} steps: {short_floor:.0f} steps/s",
@@ -2008,9 +2012,10 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
         "FLOPs (torch's FLOP counter) at the matmul rate above, as a fraction of the time taken.",
         "FLOPs vs SAC: the least a sibling can cost relative to SAC where matmuls bound the update.",
         "Matmuls alone: each matmul of the update (and the step's action), with its shapes and",
-        "strides, timed alone on random data (the fastest of five timed blocks, as the matmul",
-        "rate), summed per update; their share of the time per update bounds what a change that",
-        "keeps the matmuls can gain: at most 1 / share.",
+        "strides, timed alone on random data (the fastest of "
+        f"{TIMED_BLOCKS} timed blocks, as the matmul rate),",
+        "summed per update; their share of the time per update bounds what a change that keeps",
+        "the matmuls can gain: at most 1 / share.",
         "",
     ]
     header = ["script"]

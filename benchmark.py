@@ -42,7 +42,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
@@ -1982,8 +1982,11 @@ def format_speed(cmd: Speed, results: dict, rate: float, floors: tuple[float, ..
     random-action rates (the scripts' env, the same with short episodes, MiniGrid's own env)."""
     floor, short_floor, stock_floor = floors
     baseline = f" beside the scripts at `{cmd.baseline}`" if cmd.baseline else ""
-    command = "python benchmark.py speed" + (f" --baseline {cmd.baseline}" if cmd.baseline else "")
-    command += f" --repeats {cmd.repeats}" if cmd.repeats > 1 else ""
+    command = "python benchmark.py speed" + "".join(
+        f" --{field.name.replace('_', '-')} {getattr(cmd, field.name)}"
+        for field in fields(Speed)
+        if field.name not in ("root", "out_dir") and getattr(cmd, field.name) != field.default
+    )  # the options that change a measurement, where they differ from their defaults
     has_baseline = bool(cmd.baseline)
     sac, ppo = SPEED_SCRIPTS["cartpole"][0], SPEED_SCRIPTS["crossing"][0]
     lines = [

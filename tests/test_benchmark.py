@@ -935,7 +935,11 @@ def test_speed_repeats_interleave_the_versions_and_take_medians(tmp_path, monkey
     # medians: baseline 20 x 1.1 = 22 ms, current 11 ms; steps/s 1000 / 1.1 and 2000 / 1.1
     assert "| `sac_continuous_cartpole.py` | 22.00 | 11.00 | 2.00x | 1.00x |" in text
     assert "| `ppo_crossing.py` | 909 | 1818 | 2.00x |" in text
-    assert "`python benchmark.py speed --baseline abc123 --repeats 3`" in text
+    # the options that differ from their defaults, so that the command reruns this measurement
+    command = (
+        "python benchmark.py speed --baseline abc123 --cartpole-steps 1000 --crossing-steps 40"
+    )
+    assert f"`{command} --repeats 3`" in text
     assert "Each figure is the median of 3 runs, baseline and current interleaved." in text
 
 

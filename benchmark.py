@@ -1229,10 +1229,10 @@ def plot_frontier(experiment: str, runs: list[dict], out_png: Path) -> None:
     plt.close(fig)
 
 
-def format_frontier_runs(experiment: str, runs: list[dict]) -> str:
-    """One row per run: final return, the best evaluation and its step, and the first
-    evaluation at or above OPTIMAL_RETURN (190), so that a run that learned and then collapsed reads apart from
-    one that never learned."""
+def format_runs(experiment: str, runs: list[dict]) -> str:
+    """One row per cart-pole run: final return, the best evaluation and its step, and the first
+    evaluation at or above OPTIMAL_RETURN (190), so that a run that learned and then collapsed
+    reads apart from one that never learned."""
     order = list(METHODS[experiment])
     rows = [
         f"| method | sigma | seed | final | best (step) | first ≥ {OPTIMAL_RETURN:g} |",
@@ -1415,13 +1415,17 @@ def write_report(
             f"![curves]({out_png.name})",
         ]
         + (
+            [f"![frontier]({experiment}-frontier.png)"]
+            if experiment in FRONTIER_EXPERIMENTS
+            else []
+        )
+        + (
             [
-                f"![frontier]({experiment}-frontier.png)",
                 "Each run's evaluations (final, best and the step it came at, and the first "
                 "evaluation at or above 190):",
-                format_frontier_runs(experiment, runs),
+                format_runs(experiment, runs),
             ]
-            if experiment in FRONTIER_EXPERIMENTS
+            if experiment != "crossing"
             else []
         )
         + statistics_sections(experiment, runs, out_profile)

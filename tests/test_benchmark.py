@@ -757,6 +757,7 @@ def test_report_never_mixes_run_lengths(tmp_path):
         folder.mkdir(parents=True)
         summary = {
             "metrics": {"final_eval_return": value},
+            "eval_curve": [[steps, value]],
             "sps": 1.0,
             "code_version": "abc",
             "args": {"total_timesteps": steps},
@@ -1211,7 +1212,7 @@ def write_curves(root: Path, curves: dict[tuple, list[list[float]]]) -> None:
         write_run(root, experiment, f"{method}__noise{noise}__seed{seed}", summary)
 
 
-FRONTIER_CASES = {
+RUN_TABLE_CASES = {
     # A run that learns and collapses (best 189.4 at 12,000, final 9.7) reads apart from one
     # that reaches 190 (first at 6,000, the earlier of two 200s as its best's step).
     "noise-frontier": (
@@ -1248,12 +1249,24 @@ FRONTIER_CASES = {
             "| DeePS | 1 | 1 | 199.0 | 200.0 (2,000) | 2,000 |",
         ],
     ),
+    # The paper's grids list their runs too (a DBC run that reached 190 and fell, a SAC run
+    # that never reached it), ordered by method, then sigma, then seed.
+    "randomized-cartpole": (
+        {
+            ("randomized-cartpole", "dbc", 0.0, 2): [[2000, 195.0], [4000, 5.9]],
+            ("randomized-cartpole", "sac", 0.5, 3): [[2000, 120.0], [4000, 189.9]],
+        },
+        [
+            "| SAC | 0.5 | 3 | 189.9 | 189.9 (4,000) | never |",
+            "| DBC | 0 | 2 | 5.9 | 195.0 (2,000) | 2,000 |",
+        ],
+    ),
 }
 
 
-@pytest.mark.parametrize("experiment", list(FRONTIER_CASES))
-def test_a_frontier_report_lists_each_runs_best_and_first_190(experiment, tmp_path):
-    curves, expected_rows = FRONTIER_CASES[experiment]
+@pytest.mark.parametrize("experiment", list(RUN_TABLE_CASES))
+def test_a_cartpole_report_lists_each_runs_best_and_first_190(experiment, tmp_path):
+    curves, expected_rows = RUN_TABLE_CASES[experiment]
     write_curves(tmp_path / "bench", curves)
     text = benchmark.write_report(
         experiment, root=str(tmp_path / "bench"), out_dir=str(tmp_path)
@@ -1261,7 +1274,12 @@ def test_a_frontier_report_lists_each_runs_best_and_first_190(experiment, tmp_pa
     rows = text.splitlines()
     assert "| method | sigma | seed | final | best (step) | first ≥ 190 |" in rows
     assert all(row in rows for row in expected_rows), text
-    assert (tmp_path / f"{experiment}-frontier.png").stat().st_size > 5_000
+    assert rows.index(expected_rows[0]) < rows.index(expected_rows[-1])
+    frontier_png = tmp_path / f"{experiment}-frontier.png"
+    if experiment in benchmark.FRONTIER_EXPERIMENTS:
+        assert frontier_png.stat().st_size > 5_000
+    else:
+        assert not frontier_png.exists()
 
 
 @pytest.mark.parametrize("subcommand", ["run", "report", "diagnostics", "speed"])

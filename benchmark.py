@@ -139,7 +139,7 @@ METHODS["randomized-frontier"] = {
         for m, (label, script, flags) in _RANDOMIZED_BASE.items()
     },
 }
-# The experiments that lay methods along the noise axis (a frontier plot and a per-run table).
+# The experiments that lay methods along the noise axis (a frontier plot beside the per-run table).
 FRONTIER_EXPERIMENTS = ("noise-frontier", "randomized-frontier")
 
 # Methods that run at some noise levels only (default: every level of the grid).

@@ -1033,6 +1033,20 @@ def judge(claimed: tuple[str, float], low: float, high: float) -> str:
     return "holds" if all(ends_inside) else "inconclusive" if any(ends_inside) else "does not hold"
 
 
+def baselines_at_the_ceiling(claim: Claim, baselines: list[np.ndarray]) -> bool:
+    """A claim that the subject's cart-pole return lies above its baselines' cannot hold when
+    every baseline run is at the maximum return: the effect is at most 0 whatever the subject's
+    runs. Decisive with MIN_RUNS_FOR_VERDICT runs in each baseline cell, however few the
+    subject has."""
+    return (
+        claim.claimed == (">", 0.0)
+        and claim.effect in ("difference", "relative %", "lead")
+        and claim.metric == "final_eval_return"  # cart-pole: returns at most CARTPOLE_MAX_RETURN
+        and all(len(c) >= MIN_RUNS_FOR_VERDICT for c in baselines)
+        and all(np.all(c >= CARTPOLE_MAX_RETURN) for c in baselines)
+    )
+
+
 def measure_claim(claim: Claim, runs: list[dict]) -> dict:
     """The claim's effect, its 95% interval, the runs of each cell, and the verdict."""
     settings = claim_settings(claim, runs)
@@ -1051,7 +1065,14 @@ def measure_claim(claim: Claim, runs: list[dict]) -> dict:
     }
     fewest = min(len(c) for c in cells)
     verdict = judge(claim.claimed, low, high)
-    if fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
+    baselines = cells[len(settings) :]
+    if baselines_at_the_ceiling(claim, baselines):
+        runs_at_max = sum(len(c) for c in baselines)
+        verdict = (
+            f"does not hold (the baseline{'s' * (len(claim.methods) > 2)} at the maximum, "
+            f"{CARTPOLE_MAX_RETURN:g}, on all {runs_at_max} runs: no return lies above it)"
+        )
+    elif fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
         verdict = (
             f"inconclusive ({fewest} run{'s' * (fewest > 1)} in a cell; the interval: {verdict})"
         )
@@ -1321,7 +1342,15 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
         f"straddles the boundary, when a cell has fewer than {MIN_RUNS_FOR_VERDICT} runs (the "
         "interval lies within the range of the runs, and the range of n runs covers their "
         "median with probability 1 - 2 * 0.5^n only: 50% for 2 runs, 75% for 3), or when a "
-        "method has no runs at the claim's settings. Only noise levels where all the claim's methods have runs count."
+        "method has no runs at the claim's settings. Only noise levels where all the claim's "
+        "methods have runs count."
+        + (
+            " A claim that a method's return lies above its baselines' does not hold, however "
+            f"few runs the method has, when at least {MIN_RUNS_FOR_VERDICT} runs of each "
+            f"baseline cell are all at the maximum return, {CARTPOLE_MAX_RETURN:g}."
+            if experiment != "crossing"
+            else ""
+        )
         + (
             f" Optimal: a mean return of at least {OPTIMAL_RETURN:g}."
             if experiment == "sparse-cartpole"

@@ -333,3 +333,36 @@ def test_report_writes_a_performance_profile_image(cartpole_report):
     png = out.parent / "sparse-cartpole_profile.png"
     assert f"![performance profile]({png.name})" in out.read_text()
     assert_plot_image(png)
+
+
+@pytest.mark.parametrize(
+    "sac_runs, sac_low, expected",
+    [
+        (5, 200.0, "does not hold (the baseline at the maximum, 200, on all 10 runs"),
+        (4, 200.0, "inconclusive (1 run in a cell"),  # too few baseline runs to be decisive
+        (5, 199.9, "inconclusive (1 run in a cell"),  # one baseline run below the maximum
+    ],
+)
+def test_an_improvement_over_baselines_at_the_maximum_does_not_hold(sac_runs, sac_low, expected):
+    claim = claim_named("randomized-cartpole", "DeePS +53.5% over SAC")
+    sac = np.full(sac_runs, 200.0)
+    sac[0] = sac_low
+    runs = [
+        run
+        for n in (0.0, 1.0)
+        for run in cell("sac", n, sac) + cell("deeps", n, [200.0])  # DeePS one run, at 200 too
+    ]
+    result = measure_claim(claim, runs)
+    assert result["verdict"].startswith(expected)
+    if sac_low == 200.0:  # no resample of DeePS can lie above SAC then
+        assert result["effect"][2] <= 0.0
+
+
+def test_the_ceiling_rule_leaves_other_claims_to_the_interval():
+    """SAC at 200 everywhere is not evidence about "SAC fails as the noise grows" (claimed <)."""
+    claim = claim_named("sparse-cartpole", "SAC fails")
+    runs = cell("sac", 0.0, [200.0] * 5) + cell("sac", 1.0, [200.0] * 5)
+    assert measure_claim(claim, runs)["verdict"] == "does not hold"
+    claim = claim_named("sparse-cartpole", "projection at least as good")  # claimed >=
+    runs = cell("deeps", 0.0, [200.0]) + cell("deeps-normalize", 0.0, [200.0] * 5)
+    assert measure_claim(claim, runs)["verdict"].startswith("inconclusive (1 run in a cell")

@@ -1396,7 +1396,7 @@ def write_report(
         "Diverged: runs that ended when a loss became NaN or infinite, scored at their last "
         f"evaluation: {diverged}."
         if diverged
-        else "Diverged: no run."
+        else "Diverged: no run ended on a NaN or infinite loss."
     )
     out_md, out_png = Path(out_dir) / f"{experiment}.md", Path(out_dir) / f"{experiment}.png"
     out_profile = Path(out_dir) / f"{experiment}_profile.png"

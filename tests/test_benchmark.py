@@ -800,7 +800,7 @@ def test_report_counts_a_diverged_run_at_its_last_evaluation_and_names_it(tmp_pa
     seed2 = tmp_path / "bench" / "sparse-cartpole" / "dbc__noise0.5__seed2" / "summary.json"
     seed2.write_text(seed2.read_text().replace("\"loss 'qf1_loss' became inf\"", "null"))
     out = benchmark.write_report("sparse-cartpole", str(tmp_path / "bench"), str(tmp_path / "out"))
-    assert "Diverged: no run." in out.read_text()
+    assert "Diverged: no run ended on a NaN or infinite loss." in out.read_text()
     assert table_row(out.read_text(), "DBC")[3] == "54"  # (10 + 99) / 2, rounded
 
 

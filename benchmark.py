@@ -1033,6 +1033,11 @@ def judge(claimed: tuple[str, float], low: float, high: float) -> str:
     return "holds" if all(ends_inside) else "inconclusive" if any(ends_inside) else "does not hold"
 
 
+# The effects that compare a subject with baselines (EFFECTS): at most 0 when every baseline is at
+# the maximum return.
+IMPROVEMENT_EFFECTS = ("difference", "relative %", "lead")
+
+
 def baselines_at_the_ceiling(claim: Claim, baselines: list[np.ndarray]) -> bool:
     """A claim that the subject's cart-pole return lies above its baselines' cannot hold when
     every baseline run is at the maximum return: the effect is at most 0 whatever the subject's
@@ -1040,7 +1045,7 @@ def baselines_at_the_ceiling(claim: Claim, baselines: list[np.ndarray]) -> bool:
     subject has."""
     return (
         claim.claimed == (">", 0.0)
-        and claim.effect in ("difference", "relative %", "lead")
+        and claim.effect in IMPROVEMENT_EFFECTS
         and claim.metric == "final_eval_return"  # cart-pole: returns at most CARTPOLE_MAX_RETURN
         and all(len(c) >= MIN_RUNS_FOR_VERDICT for c in baselines)
         and all(np.all(c >= CARTPOLE_MAX_RETURN) for c in baselines)
@@ -1069,8 +1074,8 @@ def measure_claim(claim: Claim, runs: list[dict]) -> dict:
     if baselines_at_the_ceiling(claim, baselines):
         runs_at_max = sum(len(c) for c in baselines)
         verdict = (
-            f"does not hold (the baseline{'s' * (len(claim.methods) > 2)} at the maximum, "
-            f"{CARTPOLE_MAX_RETURN:g}, on all {runs_at_max} runs: no return lies above it)"
+            f"does not hold (all {runs_at_max} baseline runs at the maximum, "
+            f"{CARTPOLE_MAX_RETURN:g}: no return lies above it)"
         )
     elif fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
         verdict = (
@@ -1346,9 +1351,10 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
         "methods have runs count."
         + (
             " A claim that a method's return lies above its baselines' does not hold, however "
-            f"few runs the method has, when at least {MIN_RUNS_FOR_VERDICT} runs of each "
-            f"baseline cell are all at the maximum return, {CARTPOLE_MAX_RETURN:g}."
-            if experiment != "crossing"
+            f"few runs the method has, when each baseline cell has at least "
+            f"{MIN_RUNS_FOR_VERDICT} runs and every one of them is at the maximum return, "
+            f"{CARTPOLE_MAX_RETURN:g}."
+            if experiment != "crossing" and CLAIMS.get(experiment)
             else ""
         )
         + (

@@ -335,34 +335,52 @@ def test_report_writes_a_performance_profile_image(cartpole_report):
     assert_plot_image(png)
 
 
+CEILING = "does not hold (all 10 baseline runs at the maximum, 200"
+
+
 @pytest.mark.parametrize(
-    "sac_runs, sac_low, expected",
+    "sac_at_sigma_1, deeps, expected",
     [
-        (5, 200.0, "does not hold (the baseline at the maximum, 200, on all 10 runs"),
-        (4, 200.0, "inconclusive (1 run in a cell"),  # too few baseline runs to be decisive
-        (5, 199.9, "inconclusive (1 run in a cell"),  # one baseline run below the maximum
+        ([200.0] * 5, 200.0, CEILING),  # DeePS ties SAC
+        ([200.0] * 5, 150.0, CEILING),  # DeePS below: the interval says so too
+        ([200.0] * 4, 200.0, "inconclusive (1 run in a cell"),  # too few baseline runs
+        ([199.9] + [200.0] * 4, 200.0, "inconclusive (1 run in a cell"),  # one run below 200
     ],
 )
-def test_an_improvement_over_baselines_at_the_maximum_does_not_hold(sac_runs, sac_low, expected):
+def test_an_improvement_over_baselines_at_the_maximum_does_not_hold(
+    sac_at_sigma_1, deeps, expected
+):
+    """DeePS has one run per sigma; SAC five at sigma = 0, all at 200, and sac_at_sigma_1."""
     claim = claim_named("randomized-cartpole", "DeePS +53.5% over SAC")
-    sac = np.full(sac_runs, 200.0)
-    sac[0] = sac_low
-    runs = [
-        run
-        for n in (0.0, 1.0)
-        for run in cell("sac", n, sac) + cell("deeps", n, [200.0])  # DeePS one run, at 200 too
-    ]
-    result = measure_claim(claim, runs)
-    assert result["verdict"].startswith(expected)
-    if sac_low == 200.0:  # no resample of DeePS can lie above SAC then
-        assert result["effect"][2] <= 0.0
+    runs = cell("sac", 0.0, [200.0] * 5) + cell("sac", 1.0, sac_at_sigma_1)
+    runs += cell("deeps", 0.0, [deeps]) + cell("deeps", 1.0, [deeps])
+    assert measure_claim(claim, runs)["verdict"].startswith(expected)
+
+
+def test_the_ceiling_rule_holds_for_a_difference_with_the_subject_below():
+    claim = claim_named("randomized-cartpole", "DBC marginally ahead")  # DBC - DeePS at sigma = 0
+    runs = cell("dbc", 0.0, [120.0]) + cell("deeps", 0.0, [200.0] * 5)
+    assert measure_claim(claim, runs)["verdict"].startswith(
+        "does not hold (all 5 baseline runs at the maximum, 200"
+    )
 
 
 def test_the_ceiling_rule_leaves_other_claims_to_the_interval():
-    """SAC at 200 everywhere is not evidence about "SAC fails as the noise grows" (claimed <)."""
+    """The rule is for improvements over baselines only: not for a claim "<" or ">=", nor for an
+    effect of the subject alone."""
     claim = claim_named("sparse-cartpole", "SAC fails")
     runs = cell("sac", 0.0, [200.0] * 5) + cell("sac", 1.0, [200.0] * 5)
     assert measure_claim(claim, runs)["verdict"] == "does not hold"
     claim = claim_named("sparse-cartpole", "projection at least as good")  # claimed >=
     runs = cell("deeps", 0.0, [200.0]) + cell("deeps-normalize", 0.0, [200.0] * 5)
     assert measure_claim(claim, runs)["verdict"].startswith("inconclusive (1 run in a cell")
+    # an effect of the subject alone ("mean"): a second method at 200 says nothing about it
+    alone = benchmark.Claim(
+        "DeePS scores", measured="DeePS", effect="mean", methods=("deeps", "sac"),
+        settings="zero", claimed=(">", 0.0),
+    )  # fmt: skip
+    runs = cell("deeps", 0.0, [150.0]) + cell("sac", 0.0, [200.0] * 5)
+    assert (
+        measure_claim(alone, runs)["verdict"]
+        == "inconclusive (1 run in a cell; the interval: holds)"
+    )

@@ -1351,7 +1351,7 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
         "methods have runs count."
         + (
             " A claim that a method's return lies above its baselines' does not hold, however "
-            f"few runs the method has, when each baseline cell has at least "
+            "few runs the method has, when each baseline cell has at least "
             f"{MIN_RUNS_FOR_VERDICT} runs and every one of them is at the maximum return, "
             f"{CARTPOLE_MAX_RETURN:g}."
             if experiment != "crossing" and CLAIMS.get(experiment)

@@ -368,9 +368,11 @@ def test_the_ceiling_rule_holds_for_a_difference_with_the_subject_below():
 def test_the_ceiling_rule_leaves_other_claims_to_the_interval():
     """The rule is for improvements over baselines only: not for a claim "<" or ">=", nor for an
     effect of the subject alone."""
-    claim = claim_named("sparse-cartpole", "SAC fails")
-    runs = cell("sac", 0.0, [200.0] * 5) + cell("sac", 1.0, [200.0] * 5)
-    assert measure_claim(claim, runs)["verdict"] == "does not hold"
+    claim = claim_named("sparse-cartpole", "no latent constraint fails")  # claimed <
+    runs = cell("deeps-none", 0.0, [120.0]) + cell("deeps", 0.0, [200.0] * 5)
+    assert measure_claim(claim, runs)["verdict"] == (
+        "inconclusive (1 run in a cell; the interval: holds)"
+    )
     claim = claim_named("sparse-cartpole", "projection at least as good")  # claimed >=
     runs = cell("deeps", 0.0, [200.0]) + cell("deeps-normalize", 0.0, [200.0] * 5)
     assert measure_claim(claim, runs)["verdict"].startswith("inconclusive (1 run in a cell")

@@ -812,6 +812,14 @@ def improvement_scores(experiment: str) -> list[tuple[str, str, str]]:
     return [("Return", "final_eval_return", "")]
 
 
+def deeps_counterpart(experiment: str, method: str) -> str:
+    """The DeePS arm a method is compared with: the one on the same task, so a method with 32
+    noise dimensions meets DeePS with 32 (where the experiment has it), not DeePS with 8."""
+    if method.endswith("-32d") and "deeps-32d" in METHODS[experiment]:
+        return "deeps-32d"
+    return "deeps"
+
+
 def format_improvement(experiment: str, runs: list[dict]) -> str:
     """Probability of improvement of DeePS over each other method, with its 95% interval:
     cart-pole over the noise levels where both have runs, crossing per score column."""
@@ -821,10 +829,11 @@ def format_improvement(experiment: str, runs: list[dict]) -> str:
     ]
     noises = sorted({r["noise"] for r in runs}, key=lambda n: -1.0 if n is None else n)
     for m in METHODS[experiment]:
-        if m == "deeps":
+        deeps_arm = deeps_counterpart(experiment, m)
+        if m == deeps_arm:
             continue
         for label, metric, layouts in improvement_scores(experiment):
-            deeps = {n: final_scores(runs, "deeps", metric, n) for n in noises}
+            deeps = {n: final_scores(runs, deeps_arm, metric, n) for n in noises}
             other = {n: final_scores(runs, m, metric, n) for n in noises}
             tasks = [n for n in noises if len(deeps[n]) and len(other[n])]
             if not tasks:
@@ -1328,7 +1337,8 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
         + "The runs column: the number of runs (seeds) of each column's cell.",
         format_statistics(experiment, runs),
         "Probability of improvement of DeePS over each other method: the chance that a DeePS "
-        "run scores higher than a run of X on the same task, ties counting half, averaged over "
+        "run scores higher than a run of X on the same task (X with 32 noise dimensions against "
+        "DeePS with 32), ties counting half, averaged over "
         + (
             "the tasks (each score column on its own)"
             if experiment == "crossing"

@@ -121,6 +121,23 @@ def test_probability_of_improvement_of_a_clear_winner_is_one():
     assert benchmark.probability_of_improvement(x_tasks, y_tasks, reps=100) == (1.0, 1.0, 1.0)
 
 
+def test_a_32_dimension_method_is_compared_with_deeps_on_32_dimensions():
+    # DeePS with 8 dimensions loses to every run, with 32 it wins: only the latter is SAC-32d's task.
+    runs = (
+        cell("deeps", 1.0, [0.0, 0.0, 0.0])
+        + cell("deeps-32d", 1.0, [200.0, 200.0])
+        + cell("sac-32d", 1.0, [100.0, 100.0, 100.0])
+        + cell("sac", 1.0, [100.0, 100.0])
+    )
+    rows = {
+        line.split(" | ")[0].removeprefix("| "): line
+        for line in benchmark.format_improvement("randomized-frontier", runs).splitlines()[2:]
+    }
+    assert rows["SAC, 32 dims"].endswith("| 2 / 3 | 1.00 | [1.00, 1.00] |")
+    assert rows["SAC"].endswith("| 3 / 2 | 0.00 | [0.00, 0.00] |")
+    assert "DeePS, 32 dims" not in rows  # DeePS is not compared with itself
+
+
 def test_performance_profile_is_the_fraction_of_runs_above_tau():
     tasks = [np.array([0.1, 0.5, 0.9]), np.array([0.2, 0.8])]
     taus = np.array([0.0, 0.3, 0.6, 0.85, 1.0])

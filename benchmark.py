@@ -1337,8 +1337,13 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
         + "The runs column: the number of runs (seeds) of each column's cell.",
         format_statistics(experiment, runs),
         "Probability of improvement of DeePS over each other method: the chance that a DeePS "
-        "run scores higher than a run of X on the same task (X with 32 noise dimensions against "
-        "DeePS with 32), ties counting half, averaged over "
+        "run scores higher than a run of X on the same task"
+        + (
+            " (X with 32 noise dimensions against DeePS with 32)"
+            if "deeps-32d" in METHODS[experiment]
+            else ""
+        )
+        + ", ties counting half, averaged over "
         + (
             "the tasks (each score column on its own)"
             if experiment == "crossing"

@@ -1,5 +1,5 @@
 """The committed tables are what results/README.md's commands make of the committed summaries
-alone: each `benchmark.py report` and `diagnostics` command it lists, run on a copy of
+alone: each `benchmark.py report` (bench/report.py) and `diagnostics` command it lists, run on a copy of
 results/summaries, writes the committed .md byte for byte (the plots are not compared)."""
 
 import re
@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-import benchmark
+from bench.diagnostics import write_diagnostics_report
+from bench.report import write_report
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "results"
@@ -36,7 +37,7 @@ def test_a_committed_table_regenerates_from_the_committed_summaries(
     # saves beside a summary lands in the repository.
     shutil.copytree(ROOT / root, tmp_path / root)
     monkeypatch.chdir(tmp_path)
-    write = benchmark.write_diagnostics_report if kind == "diagnostics" else benchmark.write_report
+    write = write_diagnostics_report if kind == "diagnostics" else write_report
     out = write(experiment, root, "out")
     committed = RESULTS / out.name
     assert out.read_text() == committed.read_text(), (

@@ -1,7 +1,6 @@
-"""Tests of `benchmark.py run --launcher slurm` on submitit's local executor (no Slurm daemons):
-submission of a grid as one array, the options passed to submitit, skipping finished runs and
-runs still queued or running (the Slurm queue is faked), the failure list, and a requeued run
-starting over in a clean folder. tests/slurm_integration.sh runs the same against live Slurm."""
+"""Tests of bench/slurm.py, `run --launcher slurm`, on submitit's local executor (no Slurm daemons):
+the submitit parameters, one submission per run, resume, requeue, failures, and a real tiny run
+through the CLI (tests/slurm_integration.sh runs a sweep against real Slurm daemons)."""
 
 from __future__ import annotations
 
@@ -12,11 +11,11 @@ from dataclasses import replace
 
 import pytest
 import tyro
-from test_benchmark import fake_job
+from _bench_helpers import UNFINISHED_SUMMARIES, fake_job
 
-import benchmark
-from benchmark import (
-    Run,
+from bench import cli, experiments, slurm
+from bench.options import RunOptions
+from bench.slurm import (
     make_slurm_executor,
     read_submission,
     run_on_cluster,
@@ -56,8 +55,8 @@ def submit(jobs, cluster, **kwargs):
     return submit_grid(jobs, cluster, queue_states=cluster.queue, poll_seconds=0.1, **kwargs)
 
 
-def parse_run(argv: list[str]) -> Run:
-    return tyro.cli(Run, args=argv)
+def parse_run(argv: list[str]) -> RunOptions:
+    return tyro.cli(RunOptions, args=argv)
 
 
 def test_slurm_options_become_submitit_parameters():
@@ -102,20 +101,20 @@ def test_slurm_parameters_reach_the_sbatch_script(tmp_path, monkeypatch):
 
 
 def test_a_bad_additional_option_is_an_error(capsys, monkeypatch):
-    monkeypatch.setattr(benchmark, "make_slurm_executor", NoCluster)
+    monkeypatch.setattr(slurm, "make_slurm_executor", NoCluster)
     argv = "run --experiment crossing --launcher slurm --slurm-additional account".split()
-    assert benchmark.main(argv) == 2
+    assert cli.main(argv) == 2
     assert "--slurm-additional takes key=value items, got 'account'" in capsys.readouterr().err
 
 
 def test_the_dry_run_is_the_same_for_both_launchers(capsys, monkeypatch):
-    monkeypatch.setattr(benchmark, "make_slurm_executor", NoCluster)
+    monkeypatch.setattr(slurm, "make_slurm_executor", NoCluster)
     argv = "run --experiment sparse-cartpole --seeds 2 --noise-levels 0.0 --dry-run".split()
-    assert benchmark.main(argv) == 0
+    assert cli.main(argv) == 0
     local = capsys.readouterr().out
-    assert benchmark.main([*argv, "--launcher", "slurm"]) == 0
+    assert cli.main([*argv, "--launcher", "slurm"]) == 0
     assert capsys.readouterr().out == local
-    assert len(local.splitlines()) == 2 * len(benchmark.METHODS["sparse-cartpole"])
+    assert len(local.splitlines()) == 2 * len(experiments.METHODS["sparse-cartpole"])
 
 
 def test_a_grid_is_submitted_once_and_finished_runs_are_skipped(tmp_path, capsys):
@@ -152,7 +151,7 @@ def test_a_grid_is_submitted_once_and_finished_runs_are_skipped(tmp_path, capsys
 def test_runs_queued_or_running_are_not_submitted_twice(state, tmp_path, capsys):
     jobs = [fake_job(tmp_path, name) for name in ("a", "b")]
     for task, job in enumerate(jobs):
-        benchmark.write_submission(job, f"41_{task}")
+        slurm.write_submission(job, f"41_{task}")
     queue = {"41_0": state, "41_1": state, "99": "RUNNING"}
     result = submit_grid(jobs, NoCluster(), queue_states=lambda: queue)
     assert result["queued"] == jobs and result["submitted"] == []
@@ -164,7 +163,7 @@ def test_runs_queued_or_running_are_not_submitted_twice(state, tmp_path, capsys)
 @pytest.mark.parametrize("queue", [{}, {"41_0": "FAILED"}, {"41_0": "TIMEOUT"}])
 def test_a_run_whose_job_ended_without_a_summary_is_resubmitted(queue, tmp_path, capsys):
     job = fake_job(tmp_path, "a")
-    benchmark.write_submission(job, "41_0")
+    slurm.write_submission(job, "41_0")
     cluster = LocalCluster(tmp_path / "submitit")
     queue_states = lambda: {**queue, **cluster.queue()}  # noqa: E731
     result = submit_grid([job], cluster, wait=True, queue_states=queue_states, poll_seconds=0.1)
@@ -226,10 +225,10 @@ def test_main_submits_a_real_tiny_run_and_resumes(tmp_path, monkeypatch, capsys)
         clusters.append(LocalCluster(folder, parameters))
         return clusters[-1]
 
-    monkeypatch.setattr(benchmark, "make_slurm_executor", local_executor)
+    monkeypatch.setattr(slurm, "make_slurm_executor", local_executor)
     queue = lambda: {k: v for c in clusters for k, v in c.queue().items()}  # noqa: E731
-    monkeypatch.setattr(benchmark, "squeue_states", queue)
-    monkeypatch.setattr(benchmark, "SLURM_POLL_SECONDS", 0.2)
+    monkeypatch.setattr(slurm, "squeue_states", queue)
+    monkeypatch.setattr(slurm, "SLURM_POLL_SECONDS", 0.2)
     root = tmp_path / "bench"
     argv = [
         *"run --experiment sparse-cartpole --methods sac --noise-levels 1.0 --seeds 1".split(),
@@ -239,14 +238,14 @@ def test_main_submits_a_real_tiny_run_and_resumes(tmp_path, monkeypatch, capsys)
     run_path = root / "sparse-cartpole" / "sac__noise1.0__seed1__steps300"
     run_path.mkdir(parents=True)
     (run_path / "events.out.tfevents.1.old").write_text("first attempt")
-    assert benchmark.main(argv) == 0  # submits, does not wait
+    assert cli.main(argv) == 0  # submits, does not wait
     out = capsys.readouterr().out
     assert "submitted 1 runs as Slurm job array" in out
     assert f"progress: squeue -u $USER; logs: {root / 'sparse-cartpole' / 'logs'}/" in out
     wait_command = shlex.join(["python", "benchmark.py", *argv, "--wait"])
     report = f"python benchmark.py report --experiment sparse-cartpole --root {root} "
     assert f"  {wait_command}\n" in out and f"  {report}--total-timesteps 300\n" in out
-    assert benchmark.main([*argv, "--wait"]) == 0  # the run is queued: waits, submits nothing
+    assert cli.main([*argv, "--wait"]) == 0  # the run is queued: waits, submits nothing
     out = capsys.readouterr().out
     assert "1 queued or running, 0 to submit" in out and "1 of 1 runs finished, 0 failed" in out
     assert len(clusters[0].jobs) == 1 and len(clusters) == 2 and clusters[1].jobs == []
@@ -259,3 +258,26 @@ def test_main_submits_a_real_tiny_run_and_resumes(tmp_path, monkeypatch, capsys)
         "final eval return"
         in (root / "sparse-cartpole" / "logs" / f"{run_path.name}.log").read_text()
     )
+
+
+@pytest.mark.parametrize("case", list(UNFINISHED_SUMMARIES))
+def test_a_run_whose_summary_does_not_count_is_submitted_again(case, tmp_path, capsys):
+    """A corrupt, truncated or interrupted summary.json: the run is not skipped (named in one
+    line on stderr), and its job starts it over in a clean folder."""
+    job = fake_job(tmp_path, "a")
+    job.run_path.mkdir(parents=True)
+    (job.run_path / "events.out.tfevents.1.old").write_text("first attempt")
+    (job.run_path / "summary.json").write_text(UNFINISHED_SUMMARIES[case][0])
+    assert run_on_cluster(job, str(tmp_path), threads=1) == 0
+    assert sorted(p.name for p in job.run_path.iterdir()) == ["summary.json"]
+    assert (job.run_path / "summary.json").read_text() == "{}"
+    (job.run_path / "summary.json").write_text(UNFINISHED_SUMMARIES[case][0])
+    with pytest.raises(AssertionError, match="submitted a job"):  # not skipped: submitted
+        submit_grid([job], NoCluster(), queue_states=lambda: {})
+    captured = capsys.readouterr()
+    assert (
+        "1 runs in the grid, 0 already finished, 0 queued or running, 1 to submit" in captured.out
+    )
+    (line,) = captured.err.splitlines()
+    assert line.startswith(f"runs again: {job.run_path / 'summary.json'}: ")
+    assert UNFINISHED_SUMMARIES[case][1] in line

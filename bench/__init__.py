@@ -1,0 +1,19 @@
+"""The benchmark: the paper's experiments and the project's extensions, run, tabulated and
+plotted. `python benchmark.py SUBCOMMAND` (or `deeps-bench SUBCOMMAND`) calls bench.cli.main.
+
+Modules, each depending only on those listed before it:
+  experiments   methods, noise grids, shared points, the paper's reported values, the grid's Jobs
+  runs          run folders, summary.json (finished or not), locks, loading runs, git commit
+  stats         rliable wrappers: IQM and mean, probability of improvement, performance profile
+  claims        the paper's claims and their verdicts
+  tables        the report's Markdown tables
+  plots         the report's figures
+  report        `report`: results/<experiment>.md and its figures
+  diagnostics   `diagnostics`: results/<experiment>-metric.md and .png
+  options       the subcommands' options (flags, defaults, help)
+  local         the local launcher (a pool of worker processes)
+  slurm         the Slurm launcher (a submitit job array)
+  timing        timers and the machine's floors of the speed measurement
+  speed         `speed`: results/speed.md (programs it runs: speed_programs/)
+  cli           the command line
+"""

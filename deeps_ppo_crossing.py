@@ -1,4 +1,4 @@
-"""PPO + RAPID, then DeePS state aggregation, on MiniGrid simple crossing: the paper's method.
+"""PPO + RAPID, then DeePS state aggregation, on MiniGrid simple crossing or any MiniGrid env: the paper's method.
 
 Paper: "Deep Policy Similarities" (DeePS), section "Crossing environment" (Table 5, DeePS row):
 "we first train the DeePS model with an additional RAPID loss for 1,000,000 timesteps to
@@ -11,19 +11,28 @@ of RAPID's imitation. Spec: SPEC.md sections 1, 2.2, 6, 7 and 9.
 Run:
     python deeps_ppo_crossing.py --seed 1
     python deeps_ppo_crossing.py --total-timesteps 200000 --aggregation-start 150000 --num-envs 4
+    python deeps_ppo_crossing.py --env-id MiniGrid-Empty-5x5-v0 --total-timesteps 20000
+    python deeps_ppo_crossing.py --eval-model runs/RUN/model.pt --capture-video
     tensorboard --logdir runs
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 import math
 import os
+import pickle
+import random
+import signal
+import subprocess
 import sys
 import time
 from collections import defaultdict, deque
-from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -32,14 +41,47 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 import envs
 
 
 @dataclass
-class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
+class Args:
+    # Run (the same in every script)
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (prefix of the run folder)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the envs), 0 .. 999"""
+    torch_deterministic: bool = True
+    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
+    cuda: bool = True
+    """use a GPU when one is present"""
+    track: bool = False
+    """log the run to Weights & Biases (`pip install wandb`)"""
+    wandb_project_name: str = "deeps"
+    """the Weights & Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (team); none: your default"""
+    capture_video: bool = False
+    """record one more episode at every evaluation as a video into the run folder's videos/"""
+    save_model: bool = False
+    """save the networks and the flags into the run folder's model.pt"""
+    eval_model: str = ""
+    """a model.pt to evaluate (and with --capture-video record) instead of training"""
+    run_dir: str = "runs"
+    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
+    run_name: str = ""
+    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
+    progress_bar: bool = True
+    """show a progress bar when stderr is a terminal"""
+    torch_threads: int = 0
+    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
+
+    # Environment (SPEC 2.2)
+    env_id: str = envs.CROSSING_ID
+    """the env: the paper's simple crossing, or any MiniGrid env (its 147-value view)"""
 
     # Algorithm (SPEC 6)
     total_timesteps: int = 1_500_000
@@ -77,11 +119,11 @@ class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
     eval_frequency: int = 50_000
     """evaluate on the test layouts every this many steps (and at the end)"""
     eval_episodes: int = 10
-    """test episodes per test layout, all run as one batched vector env"""
+    """test episodes per test layout (another env: test episodes), all run as one batched vector env"""
     unseen_eval_frequency: int = 500_000
-    """evaluate on all 32 layouts outside training every this many steps (and at the end)"""
+    """crossing only: evaluate on all 32 layouts outside training every this many steps (and at the end)"""
     unseen_eval_episodes: int = 10
-    """sampled-action episodes per unseen layout (one more takes the most likely action)"""
+    """crossing only: sampled-action episodes per unseen layout (one more takes the most likely action)"""
     diagnostics_frequency: int = 10
     """measure each loss term's gradient on the encoder every this many iterations"""
 
@@ -117,43 +159,87 @@ class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
 
 
 def check_args(args: Args) -> list[str]:
-    """Every invalid value in ``args``, as messages that name the flag and its allowed range:
-    the rules below, and > 0 for every other numeric flag."""
+    """Every invalid flag value, as messages that name the flag and its allowed values (each
+    numeric flag has a rule); for another env than the crossing, whether it can run here."""
     rules = {
-        "gamma": envs.UNIT_INTERVAL,
-        "gae_lambda": envs.UNIT_INTERVAL,
-        "clip_coef": envs.NON_NEGATIVE,
-        "ent_coef": envs.NON_NEGATIVE,
-        "vf_coef": envs.NON_NEGATIVE,
-        "imitation_steps": envs.NON_NEGATIVE,
-        "return_score_coef": envs.NON_NEGATIVE,
-        "local_score_coef": envs.NON_NEGATIVE,
-        "global_score_coef": envs.NON_NEGATIVE,
-        "aggregation_start": envs.NON_NEGATIVE,
-        "deeps_coef": envs.NON_NEGATIVE,
-        "transition_coef": envs.NON_NEGATIVE,
+        "total_timesteps": POSITIVE,
+        "learning_rate": POSITIVE,
+        "num_envs": POSITIVE,
+        "num_steps": POSITIVE,
+        "gamma": UNIT_INTERVAL,
+        "gae_lambda": UNIT_INTERVAL,
+        "num_minibatches": POSITIVE,
+        "update_epochs": POSITIVE,
+        "clip_coef": NON_NEGATIVE,
+        "ent_coef": NON_NEGATIVE,
+        "vf_coef": NON_NEGATIVE,
+        "max_grad_norm": POSITIVE,
+        "feature_dim": POSITIVE,
+        "train_return_window": POSITIVE,
+        "eval_frequency": POSITIVE,
+        "eval_episodes": POSITIVE,
+        "unseen_eval_frequency": POSITIVE,
+        "unseen_eval_episodes": POSITIVE,
+        "diagnostics_frequency": POSITIVE,
+        "ranking_buffer_size": POSITIVE,
+        "return_score_coef": NON_NEGATIVE,
+        "local_score_coef": NON_NEGATIVE,
+        "global_score_coef": NON_NEGATIVE,
+        "imitation_steps": NON_NEGATIVE,
+        "imitation_batch_size": POSITIVE,
+        "aggregation_start": NON_NEGATIVE,
+        "deeps_coef": NON_NEGATIVE,
+        "transition_coef": NON_NEGATIVE,
+        "transition_hidden_dim": POSITIVE,
+        "projection_dim": POSITIVE,
         "deeps_target_tau": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
     }
-    errors = envs.invalid_flags(args, rules)
+    errors = invalid_flags(args, rules)
     if not errors and (args.num_envs * args.num_steps) % args.num_minibatches != 0:
         errors.append("--num-minibatches must divide --num-envs x --num-steps")
+    if args.env_id == envs.CROSSING_ID:
+        return errors
+    crossing_only = {
+        "unseen-eval-frequency": args.unseen_eval_frequency != Args.unseen_eval_frequency,
+        "unseen-eval-episodes": args.unseen_eval_episodes != Args.unseen_eval_episodes,
+    }
+    errors += [
+        f"--{f} applies to {envs.CROSSING_ID} only" for f, set_ in crossing_only.items() if set_
+    ]
+    try:
+        env = envs.make_minigrid(args.env_id)
+    except (gym.error.Error, ImportError) as error:
+        return [*errors, f"--env-id {args.env_id}: {error}"]
+    view, action_space = env.env.observation_space, env.action_space
+    env.close()
+    image = view.spaces.get("image") if isinstance(view, gym.spaces.Dict) else None
+    if image is None or image.shape != (7, 7, 3):
+        errors.append(f"--env-id {args.env_id}: needs MiniGrid's 7x7x3 image view, has {view}")
+    if not isinstance(action_space, gym.spaces.Discrete):
+        errors.append(f"--env-id {args.env_id}: needs a Discrete action space, has {action_space}")
     return errors
 
 
-def make_env(layouts: tuple[int, ...]):
-    """A thunk for one crossing env drawing one of `layouts` at each reset."""
+def make_env(
+    args: Args, layouts: tuple[int, ...] = (), render_mode: Optional[str] = None
+) -> gym.Env:
+    """One env with episode statistics and the flat 147-value view: the crossing drawing one of
+    `layouts` at each reset, or the other MiniGrid env --env-id (`layouts` unused)."""
+    if args.env_id == envs.CROSSING_ID:
+        env = envs.make_crossing(layouts, render_mode=render_mode)
+    else:
+        env = envs.make_minigrid(args.env_id, render_mode)
+    return gym.wrappers.RecordEpisodeStatistics(env)
 
-    def thunk():
-        return gym.wrappers.RecordEpisodeStatistics(envs.make_crossing(layouts))
 
-    return thunk
+def make_vector_env(args: Args, layouts: list[tuple[int, ...]]) -> gym.vector.SyncVectorEnv:
+    """One make_env env per entry of `layouts`.
 
-
-def make_vector_env(layouts: list[tuple[int, ...]]) -> gym.vector.SyncVectorEnv:
-    # Same-step autoreset: the obs after a final step is the next episode's first, and the
-    # final obs is in info["final_obs"]; no phantom transition crosses the boundary.
+    Same-step autoreset: the obs after a final step is the next episode's first, and the
+    final obs is in info["final_obs"]; no phantom transition crosses the boundary.
+    """
     return gym.vector.SyncVectorEnv(
-        [make_env(layout) for layout in layouts],
+        [lambda k=k: make_env(args, k) for k in layouts],
         autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
     )
 
@@ -599,6 +685,20 @@ def encoder_grad_norms(
     return norms
 
 
+def second_half_medians(history: dict[str, list[tuple[int, float]]], total_steps: int) -> dict:
+    """Median of each logged diagnostic over the points logged after step total_steps / 2.
+
+    The scripts keep these in summary.json, so a run's late-training gradient norms and metric
+    distances can be read without its event file. A diagnostic never logged there is left out.
+    """
+    medians = {}
+    for name, points in history.items():
+        late = [value for step, value in points if step > total_steps / 2]
+        if late:
+            medians[name] = float(np.median(late))
+    return medians
+
+
 def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     """nn.utils.clip_grad_norm_'s rule: scale all gradients by min(1, max_norm / (norm + 1e-6)),
     norm the L2 norm of all of them (the norm of the per-tensor norms, as torch computes it);
@@ -609,24 +709,177 @@ def clip_grad_norm(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     return norm
 
 
+# ---------------------------------------------------------------------------------------------
+# Run plumbing, the same in every script (tests/test_script_blocks.py checks it): flag rules,
+# which code ran, NaN checks, summary.json, and Ctrl-C / SIGTERM.
+# ---------------------------------------------------------------------------------------------
+
+Rule = tuple[Callable[[Any], bool], str]  # (is_valid, what a valid value must do)
+POSITIVE: Rule = (lambda v: v > 0, "be > 0")
+NON_NEGATIVE: Rule = (lambda v: v >= 0, "be >= 0")
+UNIT_INTERVAL: Rule = (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]")
+# The run flags (Args' first block): --eval-model keeps these of the command line, and takes
+# every other flag from the saved run.
+RUN_FLAGS = (
+    *("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name"),
+    *("wandb_entity", "capture_video", "save_model", "eval_model", "run_dir", "run_name"),
+    *("progress_bar", "torch_threads", "eval_episodes"),
+)
+# envs.eval_seed keeps every evaluation's seeds apart from the training seeds 0 .. 999.
+RUN_RULES: dict[str, Rule] = {
+    "seed": (lambda v: 0 <= v < 1000, "lie in 0 .. 999"),
+    "torch_threads": NON_NEGATIVE,
+}
+
+
+def invalid_flags(args, rules: dict[str, Rule]) -> list[str]:
+    """A message naming the flag and its allowed values for each flag that breaks its rule."""
+    return [
+        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
+        for name, (is_valid, allowed) in {**RUN_RULES, **rules}.items()
+        if not is_valid(getattr(args, name))
+    ]
+
+
+def code_version() -> str:
+    """The code that runs, kept in summary.json: the git commit (12 hex digits) when this
+    script and envs.py are both tracked and unmodified in it, else "sha256:" and the first 12
+    hex digits of the two files' hash (a copied or edited script is never a clean commit)."""
+    paths = [os.path.abspath(__file__), os.path.abspath(envs.__file__)]
+    folder = os.path.dirname(paths[0])
+    try:
+        git = ["git", "-C", folder]
+        commit = subprocess.run(
+            [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        subprocess.run(
+            [*git, "ls-files", "--error-unmatch", *paths], capture_output=True, check=True
+        )
+        subprocess.run([*git, "diff", "--quiet", "HEAD", "--", *paths], check=True)
+        return commit
+    except (OSError, subprocess.CalledProcessError):
+        digest = hashlib.sha256()
+        for path in paths:
+            with open(path, "rb") as f:
+                digest.update(f.read())
+        return "sha256:" + digest.hexdigest()[:12]
+
+
+def divergence(losses: dict[str, torch.Tensor], global_step: int) -> Optional[str]:
+    """Names the first loss that is NaN or infinite and the step (a diverged run), or None."""
+    for name, value in losses.items():
+        value = float(value.detach())
+        if not math.isfinite(value):
+            return f"loss '{name}' became {value} at step {global_step}"
+    return None
+
+
+def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
+    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
+    reason = divergence(losses, global_step)
+    if reason:
+        raise FloatingPointError(f"{reason}; stopping the run")
+    return {name: float(value.detach()) for name, value in losses.items()}
+
+
+def write_summary(run_path: str, summary: dict) -> None:
+    """summary.json, written whole and then renamed: a run killed here leaves no partial file."""
+    path = os.path.join(run_path, "summary.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(path + ".tmp", path)
+
+
+class StopRequest:
+    """Ctrl-C or SIGTERM asks the run to stop after the current step: it then writes its
+    summary.json marked interrupted, scored at its last evaluation. A second Ctrl-C stops at once."""
+
+    def __init__(self):
+        self.signal: Optional[str] = None
+        signal.signal(signal.SIGINT, self._handle)
+        signal.signal(signal.SIGTERM, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+
+
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+    if args.eval_model:  # the saved run's env and network flags, this command's run flags
+        try:
+            saved = torch.load(args.eval_model, map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, pickle.UnpicklingError) as error:
+            sys.exit(f"error: cannot read --eval-model {args.eval_model}: {error}")
+        args = replace(args, **{k: v for k, v in saved["args"].items() if k not in RUN_FLAGS})
     if errors := check_args(args):
         sys.exit("error: " + "; ".join(errors))
+    env_name = args.env_id.replace("/", "-")
+    run_name = args.run_name or f"{env_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    try:
+        os.makedirs(run_path, exist_ok=True)
+    except OSError as error:
+        sys.exit(f"error: cannot create the run folder {run_path}: {error.strerror}")
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            dir=run_path,
+            save_code=True,
+        )
+    writer = SummaryWriter(run_path)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding (SPEC 1), threads, device
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    version = code_version()
+    stop = StopRequest()
+
     batch_size = args.num_envs * args.num_steps
     minibatch_size = batch_size // args.num_minibatches
     num_iterations = math.ceil(args.total_timesteps / batch_size)
-    # The run folder and writer; python, numpy and torch seeded (SPEC 1); threads; device.
-    run_name, run_path, writer, device = envs.start_run(args, envs.CROSSING_ID)
-    code_version = envs.code_version()  # the commit that runs, kept in summary.json
 
-    train_envs = make_vector_env([envs.TRAIN_LAYOUTS] * args.num_envs)
-    test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
-    eval_envs = make_vector_env(test_layouts)
-    # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
-    unseen = envs.ALL_UNSEEN_LAYOUTS
-    unseen_envs = make_vector_env([(k,) for k in unseen for _ in range(args.unseen_eval_episodes)])
-    greedy_envs = make_vector_env([(k,) for k in unseen])
+    if args.env_id == envs.CROSSING_ID:  # train on 10 layouts; test on 3 others, one env each
+        train_layouts = [envs.TRAIN_LAYOUTS] * args.num_envs
+        test_layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(args.eval_episodes)]
+        # Generalization beyond the paper's 3 test layouts: all 32 layouts outside training.
+        unseen = envs.ALL_UNSEEN_LAYOUTS
+    else:  # another MiniGrid env: its own episodes, tested on the eval seeds; no layouts
+        train_layouts, test_layouts, unseen = [()] * args.num_envs, [()] * args.eval_episodes, ()
+    train_envs = make_vector_env(args, train_layouts)
+    eval_envs = make_vector_env(args, test_layouts)
+    if unseen:
+        unseen_layouts = [(k,) for k in unseen for _ in range(args.unseen_eval_episodes)]
+        unseen_envs = make_vector_env(args, unseen_layouts)
+        greedy_envs = make_vector_env(args, [(k,) for k in unseen])
+    if args.capture_video:  # one more test episode per test evaluation, recorded
+        video_folder = os.path.join(run_path, "videos")
+        video_envs = gym.vector.SyncVectorEnv(
+            [
+                lambda: gym.wrappers.RecordVideo(
+                    make_env(args, envs.TEST_LAYOUTS, "rgb_array"),
+                    video_folder,
+                    lambda _: True,
+                    name_prefix="eval",
+                )
+            ]
+        )
     train_envs.action_space.seed(args.seed)
     obs_dim = train_envs.single_observation_space.shape[0]
     num_actions = train_envs.single_action_space.n
@@ -644,6 +897,22 @@ if __name__ == "__main__":
     observed_next = args.deeps_next_states == "observed"
     # fused: one kernel per step instead of a dozen small ops per tensor (1.6x on this update)
     optimizer = optim.Adam(params, lr=args.learning_rate, eps=1e-5, fused=True)
+
+    if args.eval_model:  # evaluate the saved networks (and record them), no training
+        agent.load_state_dict(saved["agent"])
+        test_seed = envs.eval_seed(args.seed, 0, eval_envs.num_envs)
+        test_returns = evaluate(agent, eval_envs, test_seed, device)
+        if args.capture_video:
+            evaluate(agent, video_envs, test_seed, device)
+            video_envs.close()
+        writer.add_scalar("eval/test_return", test_returns.mean(), 0)
+        writer.close()
+        print(
+            f"{args.eval_model}: test return {test_returns.mean():.3f} ({test_returns.std():.3f}) "
+            f"over {len(test_returns)} episodes; {run_path}"
+        )
+        sys.exit(0)
+
     # RAPID: ranking buffer, fed with each finished episode's (observation, action) rows.
     coefs = (args.return_score_coef, args.local_score_coef, args.global_score_coef)
     ranking_buffer = RankingBuffer(args.ranking_buffer_size, obs_dim, coefs, args.seed)
@@ -664,7 +933,14 @@ if __name__ == "__main__":
     eval_history, train_history, logged = [], [], {}
     diagnostics: dict[str, list[tuple[int, float]]] = defaultdict(list)  # summary.json medians
     start_time, eval_time = time.time(), 0.0
-    progress = envs.progress_bar(args, num_iterations * batch_size, run_name)
+    test_returns = np.full(eval_envs.num_envs, np.nan)  # until the first evaluation
+    last_unseen, last_greedy, unseen_success, unseen_success_greedy = math.nan, math.nan, {}, {}
+    progress = tqdm(
+        total=num_iterations * batch_size,
+        disable=None if args.progress_bar else True,  # None: shown when stderr is a terminal
+        dynamic_ncols=True,
+        desc=run_name[:40],
+    )
     next_obs, _ = train_envs.reset(seed=args.seed)
 
     for iteration in range(1, num_iterations + 1):
@@ -706,18 +982,20 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_return", float(episode["r"][i]), global_step)
                 writer.add_scalar("charts/episodic_length", int(episode["l"][i]), global_step)
                 # RAPID: rank the finished episode into the buffer (before the switch only).
-                if not aggregating:
-                    ranking_buffer.insert(
-                        np.stack(episode_obs[i]),
-                        np.array(episode_actions[i]),
-                        float(episode["r"][i]),
-                    )
-                    finished_episodes += 1
+                episode_rows = np.stack(episode_obs[i]), np.array(episode_actions[i])
                 episode_obs[i], episode_actions[i] = [], []
+                if not aggregating:
+                    ranking_buffer.insert(*episode_rows, float(episode["r"][i]))
+                    finished_episodes += 1
+            if stop.signal:
+                break
+        if stop.signal:  # a rollout cut short is not learned from
+            break
 
         # log pi_old(a|s) and V_old(s) of the whole rollout in one batched forward.
         b_obs = torch.as_tensor(obs.reshape((-1, obs_dim)), device=device)
         b_actions = torch.as_tensor(actions.reshape(-1), device=device)
+        b_next_obs = torch.as_tensor(next_obs_buf.reshape((-1, obs_dim)), device=device)
         with torch.no_grad():
             _, b_logprobs, _, b_values, _ = agent.get_action_and_value(b_obs, b_actions)
         b_values = b_values.flatten()
@@ -730,7 +1008,6 @@ if __name__ == "__main__":
         )
         b_advantages = torch.as_tensor(advantages.reshape(-1), device=device)
         b_returns = torch.as_tensor(returns.reshape(-1), device=device)
-        b_next_obs = torch.as_tensor(next_obs_buf.reshape((-1, obs_dim)), device=device)
 
         # ALGO LOGIC: PPO update, clipped surrogate and clipped value loss (CleanRL).
         b_inds = np.arange(batch_size)
@@ -794,35 +1071,34 @@ if __name__ == "__main__":
         y_pred, y_true = values.reshape(-1), returns.reshape(-1)
         var_y = np.var(y_true)
         explained_var = np.nan if var_y == 0 else 1 - np.var(y_true - y_pred) / var_y
-        losses = {
-            **ppo_stats,
-            **repr_losses,
-        }
+        losses = {**ppo_stats, **repr_losses}
         if finished_episodes and args.imitation_steps:
             losses["imitation_loss"] = il_loss
-        logged = envs.check_finite(losses, global_step)
-        writer.add_scalar("charts/phase", float(aggregating), global_step)
+        logged = check_finite(losses, global_step)
         for name, value in logged.items():
             writer.add_scalar(f"losses/{name}", value, global_step)
-        for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
-            for name, value in group.items():
-                diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
-                writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
         writer.add_scalar("losses/clipfrac", torch.stack(clipfracs).mean().item(), global_step)
         writer.add_scalar("losses/explained_variance", explained_var, global_step)
         writer.add_scalar("charts/learning_rate", optimizer.param_groups[0]["lr"], global_step)
         writer.add_scalar("charts/SPS", global_step / (time.time() - start_time), global_step)
+        writer.add_scalar("charts/phase", float(aggregating), global_step)
         if train_returns:
             writer.add_scalar("charts/train_return", np.mean(train_returns), global_step)
         if len(ranking_buffer):
             writer.add_scalar(
                 "charts/ranking_buffer_score", ranking_buffer.scores.mean(), global_step
             )
+        for prefix, group in (("grad_norms", grad_norms), ("metric", metric)):
+            for name, value in group.items():
+                diagnostics[f"{prefix}/{name}"].append((global_step, value.item()))
+                writer.add_scalar(f"{prefix}/{name}", value.item(), global_step)
 
         if global_step >= next_eval or iteration == num_iterations:
             eval_start = time.time()
             test_seed = envs.eval_seed(args.seed, len(eval_history), eval_envs.num_envs)
             test_returns = evaluate(agent, eval_envs, test_seed, device)
+            if args.capture_video:
+                evaluate(agent, video_envs, test_seed, device)
             eval_time += time.time() - eval_start
             while next_eval <= global_step:
                 next_eval += args.eval_frequency
@@ -833,7 +1109,7 @@ if __name__ == "__main__":
             writer.add_scalar("eval/test_return", last_test, global_step)
             writer.add_scalar("eval/test_return_std", float(test_returns.std()), global_step)
             progress.write(f"step {global_step}: train {train_return:.3f}, test {last_test:.3f}")
-        if global_step >= next_unseen_eval or iteration == num_iterations:
+        if unseen and (global_step >= next_unseen_eval or iteration == num_iterations):
             eval_start = time.time()
             unseen_seed = envs.eval_seed(args.seed, len(unseen_history), unseen_envs.num_envs, 1)
             unseen_returns = evaluate(agent, unseen_envs, unseen_seed, device)
@@ -841,59 +1117,68 @@ if __name__ == "__main__":
             unseen_time += time.time() - eval_start
             while next_unseen_eval <= global_step:
                 next_unseen_eval += args.unseen_eval_frequency
-            unseen_history.append([global_step, unseen_returns.mean(), greedy_returns.mean()])
-            writer.add_scalar("eval/unseen_return", unseen_returns.mean(), global_step)
-            writer.add_scalar("eval/unseen_return_greedy", greedy_returns.mean(), global_step)
+            last_unseen, last_greedy = float(unseen_returns.mean()), float(greedy_returns.mean())
+            unseen_history.append([global_step, last_unseen, last_greedy])
+            writer.add_scalar("eval/unseen_return", last_unseen, global_step)
+            writer.add_scalar("eval/unseen_return_greedy", last_greedy, global_step)
+            # Success (return > 0) per unseen layout: sampled-action rate, greedy 0 or 1.
+            successes = (unseen_returns > 0).reshape(len(unseen), -1)
+            unseen_success = {str(k): float(r.mean()) for k, r in zip(unseen, successes)}
+            unseen_success_greedy = {str(k): float(r > 0) for k, r in zip(unseen, greedy_returns)}
         progress.update(batch_size)
         progress.set_postfix(
             SPS=int(global_step / (time.time() - start_time)),
             train=f"{np.mean(train_returns) if train_returns else float('nan'):.3f}",
             test=f"{last_test:.3f}",
         )
+        if stop.signal:
+            break
 
     progress.close()
     wall_time = time.time() - start_time
     if args.save_model:
-        models = {"agent": agent, "transition_model": transition_model, "projection": projection}
-        torch.save(
-            {k: m.state_dict() for k, m in models.items()}, os.path.join(run_path, "model.pt")
-        )
+        nets = {"agent": agent, "transition_model": transition_model, "projection": projection}
+        checkpoint = {"args": asdict(args), **{k: m.state_dict() for k, m in nets.items()}}
+        torch.save(checkpoint, os.path.join(run_path, "model.pt"))
     summary = {
         "args": asdict(args),
-        "code_version": code_version,
+        "code_version": version,
+        "interrupted": stop.signal is not None,  # Ctrl-C or SIGTERM: scored at its last evaluation
         "metrics": {
             "final_train_return": float(np.mean(train_returns)) if train_returns else float("nan"),
             "final_test_return": last_test,
             "final_test_return_std": float(test_returns.std()),
-            "final_unseen_return": float(unseen_returns.mean()),
-            "final_unseen_return_greedy": float(greedy_returns.mean()),
+            "final_unseen_return": last_unseen,
+            "final_unseen_return_greedy": last_greedy,
             "num_episodes": num_episodes,
             **{f"final_{k}": v for k, v in logged.items()},
         },
-        "diagnostics": envs.second_half_medians(diagnostics, global_step),
         "eval_curve": eval_history,
-        "unseen_curve": [[step, float(s), float(g)] for step, s, g in unseen_history],
-        # Success (return > 0) per unseen layout at the end: sampled-action rate, greedy 0 or 1.
-        "unseen_layout_success": {
-            str(k): float(r.mean())
-            for k, r in zip(unseen, (unseen_returns > 0).reshape(len(unseen), -1))
-        },
-        "unseen_layout_success_greedy": {
-            str(k): float(r > 0) for k, r in zip(unseen, greedy_returns)
-        },
+        "unseen_curve": unseen_history,
+        "unseen_layout_success": unseen_success,  # at the last unseen evaluation
+        "unseen_layout_success_greedy": unseen_success_greedy,
         "train_curve": train_history,
+        "diagnostics": second_half_medians(diagnostics, global_step),
         "wall_time": wall_time,
         "sps": global_step / wall_time,
         "eval_time": eval_time,
         "unseen_eval_time": unseen_time,
         "train_sps": global_step / (wall_time - eval_time - unseen_time),
     }
-    envs.write_summary(run_path, summary)
+    write_summary(run_path, summary)
     train_envs.close()
     eval_envs.close()
-    unseen_envs.close()
-    greedy_envs.close()
+    if unseen:
+        unseen_envs.close()
+        greedy_envs.close()
+    if args.capture_video:
+        video_envs.close()
     writer.close()
+    if stop.signal:
+        print(
+            f"{stop.signal}: stopped at step {global_step}, last test {last_test:.3f}; {run_path}"
+        )
+        sys.exit(128 + signal.Signals[stop.signal].value)
     print(
         f"final train {summary['metrics']['final_train_return']:.3f}, test {last_test:.3f}; "
         f"{summary['sps']:.0f} steps/s; {run_path}"

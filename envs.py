@@ -1,38 +1,27 @@
-"""Environments shared by every DeePS script (SPEC section 2).
+"""The environments of the DeePS scripts (SPEC section 2); importing this module registers them.
 
-* ``NoisySparseCartPole-v0``: the classic cart-pole with a continuous force, a sparse reward
-  region of relative size ``sparsity`` (Kemertas & Aumentado-Armstrong 2021), ``noise_dims``
-  extra observation dimensions of i.i.d. N(0, noise^2) noise and, optionally, randomized
-  rewards (paper, "Noisy cartpole with randomized rewards"). Importing this module registers it.
+* ``NoisySparseCartPole-v0``: the classic cart-pole with a continuous force and a sparse reward
+  region of relative size ``sparsity`` (Kemertas & Aumentado-Armstrong 2021), optionally with
+  randomized rewards (paper, "Noisy cartpole with randomized rewards"), and ``noise_dims`` extra
+  observation dimensions of i.i.d. N(0, noise^2) noise.
+* ``DistractorDimensions``: that noise as a wrapper, for any env with a Box observation.
 * MiniGrid simple crossing (``MiniGrid-SimpleCrossingS9N1-v0``) with the paper's 10 training and
-  3 unseen test layouts, and the flattened 147-value egocentric observation used by RAPID.
+  3 unseen test layouts, and the flattened 147-value egocentric observation used by RAPID (the
+  same view of any MiniGrid env). MiniGrid is imported only when a MiniGrid env is built.
+* ``eval_seed``: the seeds of every evaluation, apart from every training env's.
 
-It also holds the scripts' run plumbing (common flags, flag checks, seeding, the writer, the
-progress bar, summary.json), so that each script shows only its algorithm.
+It needs gymnasium and numpy only (and MiniGrid for the crossing).
 """
 
 from __future__ import annotations
 
-import json
+import functools
 import math
-import os
-import random
-import subprocess
-import time
-from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Optional
+from collections.abc import Sequence
 
 import gymnasium as gym
-import minigrid  # registers the MiniGrid ids with gymnasium
-import minigrid.envs
 import numpy as np
-import torch
 from gymnasium import spaces
-from minigrid.core.constants import OBJECT_TO_IDX
-from minigrid.core.world_object import Wall
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
 # ---------------------------------------------------------------------------------------------
 # 2.1 Noisy sparse cart-pole
@@ -42,16 +31,16 @@ CARTPOLE_ID = "NoisySparseCartPole-v0"
 CARTPOLE_MAX_STEPS = 200
 
 
-class NoisySparseCartPoleEnv(gym.Env):
-    """Cart-pole with a continuous action in [-1, 1] (force 30·a), sparse reward and noise dims.
+class SparseCartPoleEnv(gym.Env):
+    """Cart-pole with a continuous action in [-1, 1] (force 30·a) and a sparse reward.
 
     The reward is 1 while |x| <= 2.4·sparsity and |theta| <= 12°·sparsity, else 0; as in the
     reference environment the terminating step pays 1 too. With ``randomize_rewards`` every
-    rewarded step pays u ~ U(0.5, 1.5) instead of 1. The observation is the 4 state values
-    followed by ``noise_dims`` values of fresh N(0, noise^2) noise at every reset and step.
+    rewarded step pays u ~ U(0.5, 1.5) instead of 1. The observation is the 4 state values;
+    ``NoisySparseCartPole-v0`` appends the noise dimensions (``DistractorDimensions``).
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
     gravity = 9.8
     masscart = 1.0
@@ -65,37 +54,24 @@ class NoisySparseCartPoleEnv(gym.Env):
     def __init__(
         self,
         sparsity: float = 0.01,
-        noise: float = 0.0,
-        noise_dims: int = 8,
         randomize_rewards: bool = False,
+        render_mode: str | None = None,
     ):
         if not (isinstance(sparsity, (int, float)) and 0.0 < sparsity <= 1.0):
             raise ValueError(f"sparsity must lie in (0, 1], got {sparsity!r}")
-        if not (isinstance(noise, (int, float)) and noise >= 0.0 and math.isfinite(noise)):
-            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
-        if not (isinstance(noise_dims, (int, np.integer)) and noise_dims >= 0):
-            raise ValueError(f"noise_dims must be an integer >= 0, got {noise_dims!r}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.sparsity = float(sparsity)
-        self.noise = float(noise)
-        self.noise_dims = int(noise_dims)
         self.randomize_rewards = bool(randomize_rewards)
+        self.render_mode = render_mode
 
         high = np.array(
-            [self.x_threshold * 2, np.inf, self.theta_threshold_radians * 2, np.inf]
-            + [np.inf] * self.noise_dims,
+            [self.x_threshold * 2, np.inf, self.theta_threshold_radians * 2, np.inf],
             dtype=np.float32,
         )
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.state: np.ndarray | None = None
-
-    def _observation(self) -> np.ndarray:
-        noise = (
-            self.np_random.normal(0.0, self.noise, size=self.noise_dims)
-            if self.noise > 0
-            else np.zeros(self.noise_dims)
-        )
-        return np.concatenate([self.state, noise]).astype(np.float32)
 
     def _in_reward_region(self, x: float, theta: float) -> bool:
         return (
@@ -131,23 +107,104 @@ class NoisySparseCartPoleEnv(gym.Env):
         reward = 1.0 if rewarded else 0.0
         if rewarded and self.randomize_rewards:
             reward = float(self.np_random.uniform(0.5, 1.5))
-        return self._observation(), reward, terminated, False, {}
+        return self.state.astype(np.float32), reward, terminated, False, {}
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.state = self.np_random.uniform(-0.05, 0.05, size=4)
-        return self._observation(), {}
+        return self.state.astype(np.float32), {}
+
+    def render(self) -> np.ndarray | None:
+        """A 400x600 RGB frame: the track, the cart, the pole, and the rewarded region in green."""
+        if self.render_mode != "rgb_array" or self.state is None:
+            return None
+        height, width = 400, 600
+        scale = width / (2 * self.x_threshold * 1.25)  # pixels per metre
+        frame = np.full((height, width, 3), 255, dtype=np.uint8)
+        track_y = 300
+        region = self.x_threshold * self.sparsity * scale
+        centre = width / 2
+        frame[track_y - 2 : track_y + 2, :] = 0
+        frame[track_y + 4 : track_y + 8, int(centre - region) : int(centre + region) + 1] = (
+            0,
+            160,
+            0,
+        )
+        cart_x = centre + self.state[0] * scale
+        cart_w, cart_h = 50, 30
+        left, right = int(max(cart_x - cart_w / 2, 0)), int(min(cart_x + cart_w / 2, width))
+        frame[track_y - cart_h : track_y, left:right] = (60, 60, 60)
+        # The pole: points along it, 6 pixels wide, from the cart's top at angle theta.
+        pole_len = 2 * self.length * scale
+        t = np.linspace(0.0, 1.0, 200)[:, None]
+        offsets = np.arange(-3, 4)[None, :]
+        xs = cart_x + t * pole_len * math.sin(self.state[2]) + offsets
+        ys = track_y - cart_h - t * pole_len * math.cos(self.state[2]) + 0 * offsets
+        inside = (xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)
+        frame[ys[inside].astype(int), xs[inside].astype(int)] = (200, 130, 60)
+        return frame
+
+
+class DistractorDimensions(gym.ObservationWrapper):
+    """Appends ``noise_dims`` values of fresh N(0, noise^2) noise to every observation.
+
+    The noise is drawn from the wrapped env's own generator (``env.unwrapped.np_random``) after
+    its reset or step, so seeding the env seeds the noise too. noise = 0 appends zeros. The
+    observation becomes float32 (what the networks read).
+    """
+
+    def __init__(self, env: gym.Env, noise: float = 0.0, noise_dims: int = 8):
+        super().__init__(env)
+        if not (isinstance(noise, (int, float)) and noise >= 0.0 and math.isfinite(noise)):
+            raise ValueError(f"noise must be a finite number >= 0, got {noise!r}")
+        if not (isinstance(noise_dims, (int, np.integer)) and noise_dims >= 0):
+            raise ValueError(f"noise_dims must be an integer >= 0, got {noise_dims!r}")
+        space = env.observation_space
+        if not (isinstance(space, spaces.Box) and len(space.shape) == 1):
+            raise ValueError(f"DistractorDimensions needs a flat Box observation, got {space}")
+        self.noise, self.noise_dims = float(noise), int(noise_dims)
+        extra = np.full(self.noise_dims, np.inf, dtype=np.float32)
+        self.observation_space = spaces.Box(
+            np.concatenate([space.low.astype(np.float32), -extra]),
+            np.concatenate([space.high.astype(np.float32), extra]),
+            dtype=np.float32,
+        )
+
+    def observation(self, observation):
+        noise = (
+            self.env.unwrapped.np_random.normal(0.0, self.noise, size=self.noise_dims)
+            if self.noise > 0
+            else np.zeros(self.noise_dims)
+        )
+        return np.concatenate([observation, noise]).astype(np.float32)
+
+
+def noisy_sparse_cartpole(
+    sparsity: float = 0.01,
+    noise: float = 0.0,
+    noise_dims: int = 8,
+    randomize_rewards: bool = False,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """The cart-pole with its noise dimensions, without the time limit (gym.make adds it)."""
+    return DistractorDimensions(
+        SparseCartPoleEnv(sparsity, randomize_rewards, render_mode), noise, noise_dims
+    )
 
 
 gym.register(
     id=CARTPOLE_ID,
-    entry_point=NoisySparseCartPoleEnv,
+    entry_point=noisy_sparse_cartpole,
     max_episode_steps=CARTPOLE_MAX_STEPS,
 )
 
 
 def make_cartpole(
-    sparsity: float = 0.01, noise: float = 0.0, noise_dims: int = 8, randomize_rewards: bool = False
+    sparsity: float = 0.01,
+    noise: float = 0.0,
+    noise_dims: int = 8,
+    randomize_rewards: bool = False,
+    render_mode: str | None = None,
 ) -> gym.Env:
     """The training env: ``NoisySparseCartPole-v0`` with a 200-step time limit."""
     return gym.make(
@@ -156,12 +213,15 @@ def make_cartpole(
         noise=noise,
         noise_dims=noise_dims,
         randomize_rewards=randomize_rewards,
+        render_mode=render_mode,
     )
 
 
-def make_eval_cartpole(noise: float = 0.0, noise_dims: int = 8) -> gym.Env:
+def make_eval_cartpole(
+    noise: float = 0.0, noise_dims: int = 8, render_mode: str | None = None
+) -> gym.Env:
     """The evaluation env of a run: same noise, dense reward (sparsity 1), no randomization."""
-    return make_cartpole(sparsity=1.0, noise=noise, noise_dims=noise_dims, randomize_rewards=False)
+    return make_cartpole(1.0, noise, noise_dims, randomize_rewards=False, render_mode=render_mode)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -228,70 +288,107 @@ class LayoutSampler(gym.Wrapper):
         return obs, info
 
 
-class CrossingEnv(minigrid.envs.CrossingEnv):
-    """MiniGrid's crossing env with the agent's 7x7 view computed in numpy: the same observations.
+@functools.cache
+def crossing_env_class() -> type:
+    """``CrossingEnv``: MiniGrid's crossing env with the agent's view computed in numpy.
 
-    MiniGridEnv.gen_obs builds the view cell by cell out of Python objects (a slice of the grid,
-    up to four rotations, occlusion, encoding), about 90% of a step's time. Here the grid's
-    encoding, fixed within an episode (walls and the goal never change, nothing is carried),
-    is computed once per reset, and each step cuts, rotates and occludes its window with
-    MiniGrid's rules. A grid with other objects falls back to MiniGrid's own gen_obs.
-    tests/test_envs.py checks the two against each other at every step of random episodes.
+    Defined on first use, so that MiniGrid is imported only where a MiniGrid env is built.
     """
+    import minigrid.envs
+    from minigrid.core.constants import OBJECT_TO_IDX
+    from minigrid.core.world_object import Wall
 
-    SEE_THROUGH = (OBJECT_TO_IDX["empty"], OBJECT_TO_IDX["goal"])  # objects gen_obs can reproduce
+    class CrossingEnv(minigrid.envs.CrossingEnv):
+        """MiniGrid's crossing env with the agent's 7x7 view computed in numpy: the same observations.
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        self._padded_codes, self._coded_grid = None, None  # the new episode's grid is encoded anew
-        return super().reset(seed=seed, options=options)
+        MiniGridEnv.gen_obs builds the view cell by cell out of Python objects (a slice of the grid,
+        up to four rotations, occlusion, encoding), about 90% of a step's time. Here the grid's
+        encoding, fixed within an episode (walls and the goal never change, nothing is carried),
+        is computed once per reset, and each step cuts, rotates and occludes its window with
+        MiniGrid's rules. A grid with other objects falls back to MiniGrid's own gen_obs.
+        tests/test_envs.py checks the two against each other at every step of random episodes.
+        """
 
-    def gen_obs(self):
-        if self._coded_grid is not self.grid:
-            codes = self.grid.encode()  # (width, height, 3), indexed [x, y]
-            objects = set(np.unique(codes[..., 0])) - {OBJECT_TO_IDX["wall"]}
-            pad = self.agent_view_size
-            wall = np.array(Wall().encode(), dtype=np.uint8)
-            padded = np.broadcast_to(wall, (codes.shape[0] + 2 * pad, codes.shape[1] + 2 * pad, 3))
-            self._padded_codes = padded.copy()
-            self._padded_codes[pad:-pad, pad:-pad] = codes  # outside the grid: walls, as in slice
-            self._coded_grid = self.grid
-            self._reproducible = objects <= set(self.SEE_THROUGH)
-        if not self._reproducible or self.carrying is not None or self.see_through_walls:
-            return super().gen_obs()
-        size = self.agent_view_size
-        top_x, top_y, _, _ = self.get_view_exts()
-        view = self._padded_codes[top_x + size : top_x + 2 * size, top_y + size : top_y + 2 * size]
-        for _ in range(self.agent_dir + 1):  # Grid.rotate_left: new[a, b] = old[w - 1 - b, a]
-            view = view[::-1].transpose(1, 0, 2)
-        opaque = (view[..., 0] == OBJECT_TO_IDX["wall"]).tolist()
-        # Grid.process_vis: from the agent's cell, row by row away from it, light spreads to
-        # the neighbours of each visible cell that is not a wall.
-        visible = [[False] * size for _ in range(size)]
-        visible[size // 2][size - 1] = True
-        for j in reversed(range(size)):
-            for i in range(size - 1):
-                if visible[i][j] and not opaque[i][j]:
-                    visible[i + 1][j] = True
-                    if j > 0:
-                        visible[i + 1][j - 1] = visible[i][j - 1] = True
-            for i in reversed(range(1, size)):
-                if visible[i][j] and not opaque[i][j]:
-                    visible[i - 1][j] = True
-                    if j > 0:
-                        visible[i - 1][j - 1] = visible[i][j - 1] = True
-        image = np.where(np.array(visible)[..., None], view, 0).astype(np.uint8)
-        image[size // 2, size - 1] = (OBJECT_TO_IDX["empty"], 0, 0)  # the agent's own cell
-        return {"image": image, "direction": self.agent_dir, "mission": self.mission}
+        SEE_THROUGH = (
+            OBJECT_TO_IDX["empty"],
+            OBJECT_TO_IDX["goal"],
+        )  # objects gen_obs can reproduce
+
+        def reset(self, *, seed: int | None = None, options: dict | None = None):
+            self._padded_codes, self._coded_grid = (
+                None,
+                None,
+            )  # the new episode's grid is encoded anew
+            return super().reset(seed=seed, options=options)
+
+        def gen_obs(self):
+            if self._coded_grid is not self.grid:
+                codes = self.grid.encode()  # (width, height, 3), indexed [x, y]
+                objects = set(np.unique(codes[..., 0])) - {OBJECT_TO_IDX["wall"]}
+                pad = self.agent_view_size
+                wall = np.array(Wall().encode(), dtype=np.uint8)
+                padded = np.broadcast_to(
+                    wall, (codes.shape[0] + 2 * pad, codes.shape[1] + 2 * pad, 3)
+                )
+                self._padded_codes = padded.copy()
+                self._padded_codes[pad:-pad, pad:-pad] = (
+                    codes  # outside the grid: walls, as in slice
+                )
+                self._coded_grid = self.grid
+                self._reproducible = objects <= set(self.SEE_THROUGH)
+            if not self._reproducible or self.carrying is not None or self.see_through_walls:
+                return super().gen_obs()
+            size = self.agent_view_size
+            top_x, top_y, _, _ = self.get_view_exts()
+            view = self._padded_codes[
+                top_x + size : top_x + 2 * size, top_y + size : top_y + 2 * size
+            ]
+            for _ in range(self.agent_dir + 1):  # Grid.rotate_left: new[a, b] = old[w - 1 - b, a]
+                view = view[::-1].transpose(1, 0, 2)
+            opaque = (view[..., 0] == OBJECT_TO_IDX["wall"]).tolist()
+            # Grid.process_vis: from the agent's cell, row by row away from it, light spreads to
+            # the neighbours of each visible cell that is not a wall.
+            visible = [[False] * size for _ in range(size)]
+            visible[size // 2][size - 1] = True
+            for j in reversed(range(size)):
+                for i in range(size - 1):
+                    if visible[i][j] and not opaque[i][j]:
+                        visible[i + 1][j] = True
+                        if j > 0:
+                            visible[i + 1][j - 1] = visible[i][j - 1] = True
+                for i in reversed(range(1, size)):
+                    if visible[i][j] and not opaque[i][j]:
+                        visible[i - 1][j] = True
+                        if j > 0:
+                            visible[i - 1][j - 1] = visible[i][j - 1] = True
+            image = np.where(np.array(visible)[..., None], view, 0).astype(np.uint8)
+            image[size // 2, size - 1] = (OBJECT_TO_IDX["empty"], 0, 0)  # the agent's own cell
+            return {"image": image, "direction": self.agent_dir, "mission": self.mission}
+
+    return CrossingEnv
+
+
+def _make_fast_crossing(**kwargs) -> gym.Env:
+    import minigrid  # noqa: F401  (registers CROSSING_ID, whose arguments the fast env shares)
+
+    return crossing_env_class()(**{**gym.spec(CROSSING_ID).kwargs, **kwargs})
 
 
 FAST_CROSSING_ID = "DeePS-SimpleCrossingS9N1-v0"  # CROSSING_ID with the numpy view
-gym.register(
-    id=FAST_CROSSING_ID, entry_point=CrossingEnv, kwargs=dict(gym.spec(CROSSING_ID).kwargs)
-)
+gym.register(id=FAST_CROSSING_ID, entry_point=_make_fast_crossing)
+
+
+def make_minigrid(env_id: str, render_mode: str | None = None) -> gym.Env:
+    """Any MiniGrid env with the flat 147-value view (FlatImageObservation)."""
+    import minigrid  # noqa: F401  (registers the MiniGrid ids with gymnasium)
+
+    return FlatImageObservation(gym.make(env_id, render_mode=render_mode))
 
 
 def make_crossing(
-    layouts: Sequence[int] = TRAIN_LAYOUTS, env_id: str = FAST_CROSSING_ID
+    layouts: Sequence[int] = TRAIN_LAYOUTS,
+    env_id: str = FAST_CROSSING_ID,
+    render_mode: str | None = None,
 ) -> gym.Env:
     """Simple crossing on the given layout seeds, flat 147-value observation, 324-step limit.
 
@@ -301,9 +398,7 @@ def make_crossing(
     layouts = tuple(layouts)
     if len(layouts) == 0:
         raise ValueError("layouts must name at least one layout seed, got an empty set")
-    env = gym.make(env_id)
-    env = FlatImageObservation(env)
-    return LayoutSampler(env, layouts)
+    return LayoutSampler(make_minigrid(env_id, render_mode), layouts)
 
 
 def layout_fingerprint(env: gym.Env) -> bytes:
@@ -336,143 +431,3 @@ def eval_seed(run_seed: int, eval_index: int, episodes: int, stream: int = 0) ->
             f"eval_index={eval_index}, episodes={episodes}"
         )
     return EVAL_SEED_BASE + 10**6 * run_seed + 10**5 * stream + episodes * eval_index
-
-
-# ---------------------------------------------------------------------------------------------
-# Run plumbing shared by the scripts
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class RunArgs:
-    """The flags every script has; each script's Args extends it (CleanRL's common fields)."""
-
-    exp_name: str = "run"
-    """the name of this experiment (prefix of the run folder)"""
-    seed: int = 1
-    """seed of the experiment (python, numpy, torch, the envs)"""
-    torch_deterministic: bool = True
-    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
-    cuda: bool = True
-    """use a GPU when one is present"""
-    run_dir: str = "runs"
-    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
-    run_name: str = ""
-    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
-    save_model: bool = False
-    """save the networks' state dicts into the run folder"""
-    progress_bar: bool = True
-    """show a progress bar when stderr is a terminal"""
-    torch_threads: int = 0
-    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
-
-
-Rule = tuple[Callable[[Any], bool], str]  # (is_valid, what a valid value must do)
-POSITIVE: Rule = (lambda v: v > 0, "be > 0")
-NON_NEGATIVE: Rule = (lambda v: v >= 0, "be >= 0")
-UNIT_INTERVAL: Rule = (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]")
-
-
-def invalid_flags(args: RunArgs, rules: dict[str, Rule]) -> list[str]:
-    """A message naming the flag and its allowed range for each value of ``args`` that breaks
-    its rule. A script's numeric flag without a rule must be > 0; --torch-threads >= 0."""
-    common = {f.name for f in fields(RunArgs)}
-    numeric = [
-        f.name
-        for f in fields(args)
-        if f.name not in common and type(getattr(args, f.name)) in (int, float)
-    ]
-    rules = {"torch_threads": NON_NEGATIVE, **dict.fromkeys(numeric, POSITIVE), **rules}
-    return [
-        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
-        for name, (is_valid, allowed) in rules.items()
-        if not is_valid(getattr(args, name))
-    ]
-
-
-def start_run(args: RunArgs, env_id: str) -> tuple[str, str, SummaryWriter, torch.device]:
-    """Names the run, opens its TensorBoard writer (the flags as a text table), seeds python,
-    numpy and torch (SPEC 1), sets torch's threads and picks the device."""
-    run_name = args.run_name or f"{env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_path = os.path.join(args.run_dir, run_name)
-    writer = SummaryWriter(run_path)
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
-    )
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
-    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    return run_name, run_path, writer, device
-
-
-def progress_bar(args: RunArgs, total: int, run_name: str) -> tqdm:
-    """A progress bar over `total` steps, shown when stderr is a terminal (and --progress-bar)."""
-    return tqdm(
-        total=total,
-        disable=None if args.progress_bar else True,
-        dynamic_ncols=True,
-        desc=run_name[:40],
-    )
-
-
-def divergence(losses: dict[str, torch.Tensor], global_step: int) -> Optional[str]:
-    """Names the first loss that is NaN or infinite and the step (a diverged run), or None."""
-    for name, value in losses.items():
-        value = float(value.detach())
-        if not math.isfinite(value):
-            return f"loss '{name}' became {value} at step {global_step}"
-    return None
-
-
-def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
-    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
-    reason = divergence(losses, global_step)
-    if reason:
-        raise FloatingPointError(f"{reason}; stopping the run")
-    return {name: float(value.detach()) for name, value in losses.items()}
-
-
-def write_summary(run_path: str, summary: dict) -> None:
-    """summary.json, written whole and then renamed: a run killed here leaves no partial file."""
-    path = os.path.join(run_path, "summary.json")
-    with open(path + ".tmp", "w") as f:
-        json.dump(summary, f, indent=2)
-    os.replace(path + ".tmp", path)
-
-
-def code_version() -> str | None:
-    """The git commit of this folder, with "-dirty" if a tracked Python file differs from it
-    (documentation edits do not count), or None outside a git checkout. Each script stores it
-    in summary.json, so a published number can be traced to the code that produced it."""
-    here = os.path.dirname(os.path.abspath(__file__))
-
-    def git(*cmd: str) -> str:
-        return subprocess.run(
-            ["git", "-C", here, *cmd], capture_output=True, text=True, check=True
-        ).stdout.strip()
-
-    try:
-        commit = git("rev-parse", "--short=12", "HEAD")
-        changes = git("status", "--porcelain", "-uno", "--", "*.py")
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return commit + ("-dirty" if changes else "")
-
-
-def second_half_medians(history: dict[str, list[tuple[int, float]]], total_steps: int) -> dict:
-    """Median of each logged diagnostic over the points logged after step total_steps / 2.
-
-    The scripts keep these in summary.json, so a run's late-training gradient norms and metric
-    distances can be read without its event file. A diagnostic never logged there is left out.
-    """
-    medians = {}
-    for name, points in history.items():
-        late = [value for step, value in points if step > total_steps / 2]
-        if late:
-            medians[name] = float(np.median(late))
-    return medians

@@ -1,4 +1,4 @@
-"""Soft Actor-Critic on the noisy sparse cart-pole: the baseline of the DeePS paper.
+"""Soft Actor-Critic, the DeePS paper's baseline, on the noisy sparse cart-pole or any Box-action env.
 
 Paper: "Deep Policy Similarities" (DeePS), section "Noisy sparse cartpole environment"
 (Table 2, SAC row) and "Noisy cartpole with randomized rewards" (Table 3, SAC row).
@@ -10,16 +10,26 @@ Run:
     python sac_continuous_cartpole.py --noise 0.1 --seed 3
     python sac_continuous_cartpole.py --sparsity 1.0 --randomize-rewards \
         --hidden-dim 128 --batch-size 1024 --lr-decay 0.99        # experiment 2
+    python sac_continuous_cartpole.py --env-id Pendulum-v1 --noise-dims 8 --noise 1.0
+    python sac_continuous_cartpole.py --eval-model runs/RUN/model.pt --capture-video
     tensorboard --logdir runs
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
+import pickle
+import random
+import signal
+import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from typing import Any, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -28,30 +38,63 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torch.optim as optim
 import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 import envs
 
 
 @dataclass
-class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
+class Args:
+    # Run (the same in every script)
     exp_name: str = os.path.basename(__file__)[: -len(".py")]
     """the name of this experiment (prefix of the run folder)"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the envs), 0 .. 999"""
+    torch_deterministic: bool = True
+    """use deterministic algorithms (and `torch.backends.cudnn.deterministic=True`)"""
+    cuda: bool = True
+    """use a GPU when one is present"""
+    track: bool = False
+    """log the run to Weights & Biases (`pip install wandb`)"""
+    wandb_project_name: str = "deeps"
+    """the Weights & Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (team); none: your default"""
+    capture_video: bool = False
+    """record one more episode at every evaluation as a video into the run folder's videos/"""
+    save_model: bool = False
+    """save the networks and the flags into the run folder's model.pt"""
+    eval_model: str = ""
+    """a model.pt to evaluate (and with --capture-video record) instead of training"""
+    run_dir: str = "runs"
+    """folder that receives the run folder (TensorBoard events, summary.json, models)"""
+    run_name: str = ""
+    """name of the run folder (empty: `<env>__<exp_name>__<seed>__<unix time>`)"""
+    progress_bar: bool = True
+    """show a progress bar when stderr is a terminal"""
+    torch_threads: int = 0
+    """CPU threads of torch; 0: OMP_NUM_THREADS if set, else 1 (small MLPs gain nothing from more)"""
 
     # Environment (SPEC 2.1)
+    env_id: str = envs.CARTPOLE_ID
+    """the env: the paper's cart-pole, or any gymnasium env with Box observations and actions"""
     noise: float = 0.0
     """sigma of the N(0, sigma^2) noise in each extra observation dimension"""
     noise_dims: int = 8
-    """number of extra noise dimensions appended to the 4 state values"""
+    """number of extra noise dimensions appended to the env's observation"""
     sparsity: float = 0.01
-    """relative size rho of the rewarded region, in (0, 1]; 1 is the dense cart-pole reward"""
+    """cart-pole only: relative size rho of the rewarded region, in (0, 1]; 1 is the dense reward"""
     randomize_rewards: bool = False
-    """each rewarded step pays u ~ U(0.5, 1.5) (experiment 2)"""
+    """cart-pole only: each rewarded step pays u ~ U(0.5, 1.5) (experiment 2)"""
 
     # Algorithm (SPEC 3)
     total_timesteps: int = 50_000
     """total environment steps"""
     learning_starts: int = 1_000
     """random-action steps before learning; then as many updates at once, then 1 per step"""
+    initial_burst: bool = True
+    """make `learning_starts` updates at once when learning starts (the paper's cart-pole protocol; a standard SAC has none)"""
     buffer_size: int = 50_000
     """replay buffer capacity"""
     batch_size: int = 512
@@ -89,25 +132,71 @@ class Args(envs.RunArgs):  # the common flags (seed, run folder, ...) come first
 
 
 def check_args(args: Args) -> list[str]:
-    """Every invalid value in ``args``, as messages that name the flag and its allowed range:
-    the rules below, and > 0 for every other numeric flag."""
+    """Every invalid flag value, as messages that name the flag and its allowed values (each
+    numeric flag has a rule); for another env than the cart-pole, whether it can run here."""
     rules = {
-        "sparsity": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
         "noise": (lambda v: 0.0 <= v < math.inf, "be a finite number >= 0"),
-        "noise_dims": envs.NON_NEGATIVE,
-        "learning_starts": envs.NON_NEGATIVE,
+        "noise_dims": NON_NEGATIVE,
+        "sparsity": (lambda v: 0.0 < v <= 1.0, "lie in (0, 1]"),
+        "total_timesteps": POSITIVE,
+        "learning_starts": (
+            lambda v: 0 <= v <= args.total_timesteps,
+            "lie in 0 .. --total-timesteps",
+        ),
+        "buffer_size": POSITIVE,
+        "batch_size": POSITIVE,
         "gamma": (lambda v: 0.0 <= v < 1.0, "lie in [0, 1)"),
-        "tau": envs.UNIT_INTERVAL,
+        "tau": UNIT_INTERVAL,
+        "target_network_frequency": POSITIVE,
+        "policy_frequency": POSITIVE,
+        "q_lr": POSITIVE,
+        "policy_lr": POSITIVE,
+        "alpha_lr": POSITIVE,
+        "init_alpha": POSITIVE,
+        "feature_dim": POSITIVE,
+        "hidden_dim": POSITIVE,
+        "lr_decay": POSITIVE,
+        "eval_frequency": POSITIVE,
+        "eval_episodes": POSITIVE,
+        "log_frequency": POSITIVE,
     }
-    return envs.invalid_flags(args, rules)
+    errors = invalid_flags(args, rules)
+    if args.env_id == envs.CARTPOLE_ID:
+        return errors
+    cartpole_only = {
+        "sparsity": args.sparsity != Args.sparsity,
+        "randomize-rewards": args.randomize_rewards,
+    }
+    errors += [
+        f"--{f} applies to {envs.CARTPOLE_ID} only" for f, set_ in cartpole_only.items() if set_
+    ]
+    try:
+        env = gym.make(args.env_id)
+    except (gym.error.Error, ImportError) as error:
+        return [*errors, f"--env-id {args.env_id}: {error}"]
+    obs_space, action_space = env.observation_space, env.action_space
+    env.close()
+    if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1):
+        errors.append(f"--env-id {args.env_id}: needs a flat Box observation, has {obs_space}")
+    bounded = isinstance(action_space, gym.spaces.Box) and action_space.is_bounded()
+    if not (bounded and len(action_space.shape) == 1):
+        errors.append(f"--env-id {args.env_id}: needs a bounded Box action, has {action_space}")
+    return errors
 
 
-def make_env(args: Args, evaluation: bool = False) -> gym.Env:
-    """Training env (sparse, possibly randomized) or evaluation env (dense, same noise)."""
-    if evaluation:
-        env = envs.make_eval_cartpole(noise=args.noise, noise_dims=args.noise_dims)
+def make_env(args: Args, evaluation: bool = False, render_mode: Optional[str] = None) -> gym.Env:
+    """The training env or the evaluation env (the cart-pole's: dense reward, same noise; any
+    other env's: itself), with --noise-dims distractor dimensions and actions in [-1, 1]."""
+    if args.env_id == envs.CARTPOLE_ID and evaluation:
+        env = envs.make_eval_cartpole(args.noise, args.noise_dims, render_mode)
+    elif args.env_id == envs.CARTPOLE_ID:
+        sparsity, noise, noise_dims = args.sparsity, args.noise, args.noise_dims
+        env = envs.make_cartpole(sparsity, noise, noise_dims, args.randomize_rewards, render_mode)
     else:
-        env = envs.make_cartpole(args.sparsity, args.noise, args.noise_dims, args.randomize_rewards)
+        env = gym.make(args.env_id, render_mode=render_mode)
+        # the actor's tanh range, [-1, 1], onto the env's action bounds
+        env = gym.wrappers.RescaleAction(env, np.float32(-1), np.float32(1))
+        env = envs.DistractorDimensions(env, args.noise, args.noise_dims)
     return gym.wrappers.RecordEpisodeStatistics(env)
 
 
@@ -304,18 +393,164 @@ def evaluate(
     return returns
 
 
+# ---------------------------------------------------------------------------------------------
+# Run plumbing, the same in every script (tests/test_script_blocks.py checks it): flag rules,
+# which code ran, NaN checks, summary.json, and Ctrl-C / SIGTERM.
+# ---------------------------------------------------------------------------------------------
+
+Rule = tuple[Callable[[Any], bool], str]  # (is_valid, what a valid value must do)
+POSITIVE: Rule = (lambda v: v > 0, "be > 0")
+NON_NEGATIVE: Rule = (lambda v: v >= 0, "be >= 0")
+UNIT_INTERVAL: Rule = (lambda v: 0.0 <= v <= 1.0, "lie in [0, 1]")
+# The run flags (Args' first block): --eval-model keeps these of the command line, and takes
+# every other flag from the saved run.
+RUN_FLAGS = (
+    *("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name"),
+    *("wandb_entity", "capture_video", "save_model", "eval_model", "run_dir", "run_name"),
+    *("progress_bar", "torch_threads", "eval_episodes"),
+)
+# envs.eval_seed keeps every evaluation's seeds apart from the training seeds 0 .. 999.
+RUN_RULES: dict[str, Rule] = {
+    "seed": (lambda v: 0 <= v < 1000, "lie in 0 .. 999"),
+    "torch_threads": NON_NEGATIVE,
+}
+
+
+def invalid_flags(args, rules: dict[str, Rule]) -> list[str]:
+    """A message naming the flag and its allowed values for each flag that breaks its rule."""
+    return [
+        f"--{name.replace('_', '-')} must {allowed}, got {getattr(args, name)}"
+        for name, (is_valid, allowed) in {**RUN_RULES, **rules}.items()
+        if not is_valid(getattr(args, name))
+    ]
+
+
+def code_version() -> str:
+    """The code that runs, kept in summary.json: the git commit (12 hex digits) when this
+    script and envs.py are both tracked and unmodified in it, else "sha256:" and the first 12
+    hex digits of the two files' hash (a copied or edited script is never a clean commit)."""
+    paths = [os.path.abspath(__file__), os.path.abspath(envs.__file__)]
+    folder = os.path.dirname(paths[0])
+    try:
+        git = ["git", "-C", folder]
+        commit = subprocess.run(
+            [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        subprocess.run(
+            [*git, "ls-files", "--error-unmatch", *paths], capture_output=True, check=True
+        )
+        subprocess.run([*git, "diff", "--quiet", "HEAD", "--", *paths], check=True)
+        return commit
+    except (OSError, subprocess.CalledProcessError):
+        digest = hashlib.sha256()
+        for path in paths:
+            with open(path, "rb") as f:
+                digest.update(f.read())
+        return "sha256:" + digest.hexdigest()[:12]
+
+
+def divergence(losses: dict[str, torch.Tensor], global_step: int) -> Optional[str]:
+    """Names the first loss that is NaN or infinite and the step (a diverged run), or None."""
+    for name, value in losses.items():
+        value = float(value.detach())
+        if not math.isfinite(value):
+            return f"loss '{name}' became {value} at step {global_step}"
+    return None
+
+
+def check_finite(losses: dict[str, torch.Tensor], global_step: int) -> dict[str, float]:
+    """The losses as floats; stops the run with the loss's name if one is NaN or infinite."""
+    reason = divergence(losses, global_step)
+    if reason:
+        raise FloatingPointError(f"{reason}; stopping the run")
+    return {name: float(value.detach()) for name, value in losses.items()}
+
+
+def write_summary(run_path: str, summary: dict) -> None:
+    """summary.json, written whole and then renamed: a run killed here leaves no partial file."""
+    path = os.path.join(run_path, "summary.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(summary, f, indent=2)
+    os.replace(path + ".tmp", path)
+
+
+class StopRequest:
+    """Ctrl-C or SIGTERM asks the run to stop after the current step: it then writes its
+    summary.json marked interrupted, scored at its last evaluation. A second Ctrl-C stops at once."""
+
+    def __init__(self):
+        self.signal: Optional[str] = None
+        signal.signal(signal.SIGINT, self._handle)
+        signal.signal(signal.SIGTERM, self._handle)
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+
+
 if __name__ == "__main__":
-    args = tyro.cli(Args)
+    args = tyro.cli(Args, description=__doc__.splitlines()[0])
+    if args.eval_model:  # the saved run's env and network flags, this command's run flags
+        try:
+            saved = torch.load(args.eval_model, map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, pickle.UnpicklingError) as error:
+            sys.exit(f"error: cannot read --eval-model {args.eval_model}: {error}")
+        args = replace(args, **{k: v for k, v in saved["args"].items() if k not in RUN_FLAGS})
     if errors := check_args(args):
         sys.exit("error: " + "; ".join(errors))
-    # The run folder and writer; python, numpy and torch seeded (SPEC 1); threads; device.
-    run_name, run_path, writer, device = envs.start_run(args, envs.CARTPOLE_ID)
-    code_version = envs.code_version()  # the commit that runs, kept in summary.json
+    env_name = args.env_id.replace("/", "-")
+    run_name = args.run_name or f"{env_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_path = os.path.join(args.run_dir, run_name)
+    try:
+        os.makedirs(run_path, exist_ok=True)
+    except OSError as error:
+        sys.exit(f"error: cannot create the run folder {run_path}: {error.strerror}")
+    if args.track:
+        import wandb
+
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_name,
+            dir=run_path,
+            save_code=True,
+        )
+    writer = SummaryWriter(run_path)
+    writer.add_text(
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()),
+    )
+
+    # TRY NOT TO MODIFY: seeding (SPEC 1), threads, device
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.use_deterministic_algorithms(args.torch_deterministic, warn_only=True)
+    torch.set_num_threads(args.torch_threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    version = code_version()
+    stop = StopRequest()
 
     env = make_env(args)
     eval_envs = gym.vector.SyncVectorEnv(
         [lambda: make_env(args, evaluation=True)] * args.eval_episodes
     )
+    if args.capture_video:  # one more deterministic episode per evaluation, recorded
+        video_folder = os.path.join(run_path, "videos")
+        video_envs = gym.vector.SyncVectorEnv(
+            [
+                lambda: gym.wrappers.RecordVideo(
+                    make_env(args, True, "rgb_array"),
+                    video_folder,
+                    lambda _: True,
+                    name_prefix="eval",
+                )
+            ]
+        )
     env.action_space.seed(args.seed)
     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
 
@@ -341,13 +576,35 @@ if __name__ == "__main__":
     a_optimizer = optim.Adam([log_alpha], lr=args.alpha_lr, fused=True)
     optimizers = [q_optimizer, actor_optimizer, a_optimizer]
 
+    if args.eval_model:  # evaluate the saved networks (and record them), no training
+        encoder.load_state_dict(saved["encoder"])
+        actor.load_state_dict(saved["actor"])
+        eval_seed = envs.eval_seed(args.seed, 0, args.eval_episodes)
+        eval_returns = evaluate(encoder, actor, eval_envs, eval_seed, device)
+        if args.capture_video:
+            evaluate(encoder, actor, video_envs, eval_seed, device)
+            video_envs.close()
+        writer.add_scalar("eval/episodic_return", eval_returns.mean(), 0)
+        writer.close()
+        print(
+            f"{args.eval_model}: eval return {eval_returns.mean():.1f} ({eval_returns.std():.1f}) "
+            f"over {len(eval_returns)} episodes; {run_path}"
+        )
+        sys.exit(0)
+
     rb = ReplayBuffer(args.buffer_size, obs_dim, action_dim, device, args.seed)
     start_time, eval_time = time.time(), 0.0
     num_updates, eval_count, last_eval, eval_history = 0, 0, float("nan"), []
     logged: dict[str, float] = {}
     diverged = None  # why the run ended early: a loss became NaN or infinite
     actor_loss = alpha_loss = torch.zeros((), device=device)  # logged before the first actor update
-    progress = envs.progress_bar(args, args.total_timesteps, run_name)
+    eval_returns = np.full(args.eval_episodes, np.nan)  # until the first evaluation
+    progress = tqdm(
+        total=args.total_timesteps,
+        disable=None if args.progress_bar else True,  # None: shown when stderr is a terminal
+        dynamic_ncols=True,
+        desc=run_name[:40],
+    )
 
     obs, _ = env.reset(seed=args.seed)
     for global_step in range(1, args.total_timesteps + 1):
@@ -378,8 +635,12 @@ if __name__ == "__main__":
 
         # ALGO LOGIC: training (a burst of `learning_starts` updates, then 1 per step)
         if global_step >= args.learning_starts:
-            burst = args.learning_starts if global_step == args.learning_starts else 1
+            burst = 1
+            if global_step == args.learning_starts and args.initial_burst:
+                burst = args.learning_starts
             for update in range(burst):
+                if stop.signal:
+                    break
                 if burst > 1 and update % 50 == 0:  # the bar's step count stands still here
                     progress.set_postfix_str(f"initial updates {update}/{burst}")
                 num_updates += 1
@@ -428,10 +689,10 @@ if __name__ == "__main__":
                     }
                     if args.autotune:
                         losses["alpha_loss"] = alpha_loss
-                    diverged = envs.divergence(losses, global_step)
+                    diverged = divergence(losses, global_step)
                     if diverged:  # the run ends, scored at its last evaluation (SPEC 1)
                         break
-                    logged = envs.check_finite(losses, global_step)
+                    logged = check_finite(losses, global_step)
                     for name, value in logged.items():
                         writer.add_scalar(f"losses/{name}", value, global_step)
                     writer.add_scalar("losses/qf1_values", qf1_a_values.mean().item(), global_step)
@@ -449,6 +710,8 @@ if __name__ == "__main__":
             eval_start = time.time()
             eval_seed = envs.eval_seed(args.seed, eval_count, args.eval_episodes)
             eval_returns = evaluate(encoder, actor, eval_envs, eval_seed, device)
+            if args.capture_video:
+                evaluate(encoder, actor, video_envs, eval_seed, device)
             eval_count += 1
             eval_time += time.time() - eval_start
             last_eval = float(eval_returns.mean())
@@ -463,6 +726,8 @@ if __name__ == "__main__":
             progress.set_postfix(
                 SPS=int(global_step / (time.time() - start_time)), eval=f"{last_eval:.1f}"
             )
+        if stop.signal:
+            break
 
     progress.close()
     if diverged and not eval_history:  # nothing to score it at
@@ -472,15 +737,17 @@ if __name__ == "__main__":
     wall_time = time.time() - start_time
     if args.save_model and not diverged:  # a diverged run's weights are NaN
         nets = {"encoder": encoder, "qf1": qf1, "qf2": qf2, "actor": actor}
-        torch.save({k: m.state_dict() for k, m in nets.items()}, os.path.join(run_path, "model.pt"))
+        checkpoint = {"args": asdict(args), **{k: m.state_dict() for k, m in nets.items()}}
+        torch.save(checkpoint, os.path.join(run_path, "model.pt"))
     summary = {
         "args": asdict(args),
-        "code_version": code_version,
+        "code_version": version,
         "diverged": diverged,
+        "interrupted": stop.signal is not None,  # Ctrl-C or SIGTERM: scored at its last evaluation
         "metrics": {
             "final_eval_return": last_eval,
             "final_eval_return_std": float(eval_returns.std()),
-            "best_eval_return": max(v for _, v in eval_history),
+            "best_eval_return": max((v for _, v in eval_history), default=float("nan")),
             "num_updates": num_updates,
             **{f"final_{k}": v for k, v in logged.items()},
         },
@@ -490,8 +757,15 @@ if __name__ == "__main__":
         "eval_time": eval_time,
         "train_sps": global_step / (wall_time - eval_time),
     }
-    envs.write_summary(run_path, summary)
+    write_summary(run_path, summary)
     env.close()
     eval_envs.close()
+    if args.capture_video:
+        video_envs.close()
     writer.close()
+    if stop.signal:
+        print(
+            f"{stop.signal}: stopped at step {global_step}, last eval {last_eval:.1f}; {run_path}"
+        )
+        sys.exit(128 + signal.Signals[stop.signal].value)
     print(f"final eval return {last_eval:.1f}; {summary['sps']:.0f} steps/s; {run_path}")

@@ -168,9 +168,10 @@ def final_scores(runs: list[dict], method: str, metric: str, noise: Optional[flo
 
 
 def known_code(run: dict) -> bool:
-    """Whether the run's summary.json names the clean commit that made it (no "-dirty")."""
+    """Whether the run's summary.json names the clean commit that made it: not "-dirty" (the
+    older scripts' mark), nor "sha256:..." (a script not unmodified in a commit)."""
     version = run["summary"].get("code_version")
-    return bool(version) and not version.endswith("-dirty")
+    return bool(version) and not version.endswith("-dirty") and not version.startswith("sha256:")
 
 
 def code_version(folder: Path = PROJECT_DIR) -> Optional[str]:

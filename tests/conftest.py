@@ -151,25 +151,17 @@ def help_text(script: str, capsys) -> str:
 
 
 def args_docstrings(script: str) -> dict[str, tuple[str, str]]:
-    """Field name -> (annotation source, docstring) of the script's ``Args`` and of the
-    ``envs.RunArgs`` it extends, read from their sources with ``ast`` (independently of tyro)."""
-
-    def class_fields(path: Path, name: str) -> tuple[dict[str, tuple[str, str]], list[str]]:
-        tree = ast.parse(path.read_text())
-        cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == name)
-        fields, body = {}, cls.body
-        for stmt, nxt in zip(body, [*body[1:], None]):
-            if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
-                doc = ""
-                if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-                    doc = nxt.value.value
-                fields[stmt.target.id] = (ast.unparse(stmt.annotation), doc)
-        return fields, [ast.unparse(b) for b in cls.bases]
-
-    fields, bases = class_fields(REPO_ROOT / script, "Args")
-    if "envs.RunArgs" in bases:
-        common, _ = class_fields(REPO_ROOT / "envs.py", "RunArgs")
-        fields = {**common, **fields}
+    """Field name -> (annotation source, docstring) of the script's ``Args`` (every flag: the
+    scripts are self-contained), read from its source with ``ast`` (independently of tyro)."""
+    tree = ast.parse((REPO_ROOT / script).read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    fields, body = {}, cls.body
+    for stmt, nxt in zip(body, [*body[1:], None]):
+        if isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name):
+            doc = ""
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+                doc = nxt.value.value
+            fields[stmt.target.id] = (ast.unparse(stmt.annotation), doc)
     return fields
 
 

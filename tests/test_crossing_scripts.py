@@ -6,7 +6,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
 import shlex
+import signal
+import subprocess
+import sys
+from dataclasses import asdict
 
 import numpy as np
 import pytest
@@ -23,7 +29,15 @@ from _crossing_helpers import (
     CycleEnv,
     cycle_obs,
 )
-from conftest import Run, assert_target_copies_moved, read_tensor_tags, run_cli, run_in_process
+from conftest import (
+    REPO_ROOT,
+    Run,
+    assert_target_copies_moved,
+    read_scalars,
+    read_tensor_tags,
+    run_cli,
+    run_in_process,
+)
 
 import dbc_ppo_crossing
 import deeps_ppo_crossing
@@ -104,6 +118,9 @@ SAVED_NETWORKS = {
 }
 
 
+OTHER_ENV = "MiniGrid-Empty-5x5-v0"  # another MiniGrid env: 100-step limit, 7 actions
+
+
 def value_of(agent, x):
     """V(x) = critic(phi(x)), the agent's value head on its encoder."""
     return agent.critic(agent.encoder(x))
@@ -173,7 +190,9 @@ def test_summary_metrics(crossing_runs, config):
     assert metrics["final_train_return"] == run.summary["train_curve"][-1][1]
     assert run.summary["args"]["total_timesteps"] == total
     assert run.summary["sps"] == pytest.approx(total / run.summary["wall_time"])
-    assert run.summary["code_version"] == envs.code_version()  # the checkout the tests run in
+    # The checkout the tests run in: its commit, or the files' hash in a modified tree.
+    assert run.summary["code_version"] == MODULES[CONFIGS[config][0]].code_version()
+    assert run.summary["interrupted"] is False
 
 
 @pytest.mark.parametrize("config", CONFIGS)
@@ -290,7 +309,8 @@ def test_saved_model(crossing_runs, config):
     script, _, flags = CONFIGS[config]
     run = crossing_runs(config, *([] if "--save-model" in flags else ["--save-model"]))
     checkpoint = torch.load(run.path / "model.pt", map_location="cpu", weights_only=True)
-    assert set(checkpoint) == SAVED_NETWORKS[script]
+    assert set(checkpoint) == SAVED_NETWORKS[script] | {"args"}
+    assert checkpoint.pop("args") == asdict(run.namespace["args"]) == run.summary["args"]
     for name, state in checkpoint.items():
         live = run.namespace[name].state_dict()
         assert set(state) == set(live), name
@@ -375,7 +395,7 @@ def cycle_run(monkeypatch, tmp_path):
         monkeypatch.setattr(
             envs,
             "make_crossing",
-            lambda layouts=envs.TRAIN_LAYOUTS: CycleEnv(CYCLE_LENGTH, CYCLE_REWARD, end_mode),
+            lambda layouts=envs.TRAIN_LAYOUTS, **_: CycleEnv(CYCLE_LENGTH, CYCLE_REWARD, end_mode),
         )
         argv = [*BASE_ARGS, "--total-timesteps", "128", "--eval-frequency", "128"]
         argv += ["--learning-rate", "1e-12", "--run-dir", str(tmp_path), "--run-name", "c"]
@@ -452,6 +472,10 @@ BAD_FLAGS = [
     (DBC, ["--reward-coef=-1"], "--reward-coef"),
     (DEEPS, ["--aggregation-start=-5"], "--aggregation-start"),
     (DEEPS, ["--num-steps", "10"], "--num-minibatches"),  # 4 minibatches do not divide 10
+    (PPO, ["--seed", "1000"], "--seed"),  # evaluation seeds are kept apart from 0 .. 999
+    (RAPID, ["--env-id", "MiniGrid-NoSuchEnv-v0"], "--env-id"),
+    (DBC, ["--env-id", "CartPole-v1"], "--env-id"),  # no MiniGrid view
+    (DEEPS, ["--env-id", OTHER_ENV, "--unseen-eval-episodes", "3"], "--unseen-eval-episodes"),
 ]
 
 
@@ -463,7 +487,21 @@ def test_bad_values_stop_before_any_work(script, argv, flag, tmp_path):
         run_in_process(script, [*argv, "--run-dir", str(tmp_path)])
     message = exit_info.value.code
     assert isinstance(message, str) and message.startswith("error: ") and flag in message
+    assert "\n" not in message
     assert list(tmp_path.iterdir()) == [], "nothing may be written before the arguments pass"
+
+
+@pytest.mark.parametrize("script", [PPO, DEEPS])
+def test_unwritable_run_dir_stops_with_one_line(script, tmp_path):
+    """A --run-dir that cannot hold folders (here a file) stops before any work, in one line."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as exit_info:
+        run_in_process(script, ["--run-dir", str(blocker / "runs"), "--run-name", "r"])
+    message = exit_info.value.code
+    assert message.startswith("error: cannot create the run folder ") and "\n" not in message
+    assert str(blocker / "runs" / "r") in message
+    assert sorted(tmp_path.iterdir()) == [blocker] and blocker.read_text() == "x"
 
 
 @pytest.mark.parametrize(
@@ -471,14 +509,17 @@ def test_bad_values_stop_before_any_work(script, argv, flag, tmp_path):
     [
         (DEEPS, ["--aggregation-start", "-5"], 1, "--aggregation-start"),
         (RAPID, ["--no-such"], 2, "--no-such"),
+        (PPO, ["--env-id", "NoSuchEnv-v0"], 1, "--env-id"),
     ],
-    ids=["deeps-negative-switch", "rapid-unknown-flag"],
+    ids=["deeps-negative-switch", "rapid-unknown-flag", "ppo-unknown-env"],
 )
 def test_cli_exit_code_and_message(script, argv, exit_code, flag, tmp_path):
     result = run_cli(script, *argv, cwd=tmp_path)
     assert result.returncode == exit_code
     assert flag in result.stderr, result.stderr
     assert "Traceback" not in result.stderr
+    if exit_code == 1:  # the scripts' own checks: one line
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert list(tmp_path.iterdir()) == []
 
 
@@ -522,3 +563,192 @@ def test_deeps_observed_next_states_change_only_the_aggregation_phase(crossing_r
         assert [(s, v) for s, v in observed.scalars[tag] if s <= SWITCH] == before, tag
     assert observed.scalars["losses/deeps_loss"] != online.scalars["losses/deeps_loss"]
     assert observed.summary["args"]["deeps_next_states"] == "observed"
+
+
+# ---------------------------------------------------------------------------------------------
+# Another MiniGrid env (--env-id), videos, --eval-model, and Ctrl-C
+# ---------------------------------------------------------------------------------------------
+
+OTHER_TOTAL, OTHER_EVAL_FREQUENCY, OTHER_EVAL_EPISODES, OTHER_SWITCH = 256, 128, 2, 128
+OTHER_FLAGS = {
+    PPO: [],
+    RAPID: RANKING_ARGS,
+    DBC: SMALL_MODEL,
+    DEEPS: [*RANKING_ARGS, *SMALL_MODEL, "--aggregation-start", str(OTHER_SWITCH)],
+}
+
+
+@pytest.fixture(scope="session")
+def other_env_runs(tmp_path_factory):
+    """Factory of tiny runs on OTHER_ENV with --save-model, cached: ``other_env_runs(script,
+    *extra)``; 4 rollouts of 64 steps, tests at steps 128 and 256."""
+    root = tmp_path_factory.mktemp("other_env_runs")
+    runs: dict[tuple, Run] = {}
+
+    def run(script: str, *extra: str) -> Run:
+        if (script, *extra) not in runs:
+            name = f"{script[:-3]}-{len(runs)}"
+            argv = ["--env-id", OTHER_ENV, "--num-steps", str(NUM_STEPS), "--no-progress-bar"]
+            argv += ["--total-timesteps", str(OTHER_TOTAL), "--eval-frequency"]
+            argv += [str(OTHER_EVAL_FREQUENCY), "--eval-episodes", str(OTHER_EVAL_EPISODES)]
+            argv += [*OTHER_FLAGS[script], "--save-model", *extra]
+            argv += ["--run-dir", str(root), "--run-name", name]
+            runs[(script, *extra)] = load_run(root, name, run_in_process(script, argv))
+        return runs[(script, *extra)]
+
+    return run
+
+
+def hand_test_returns(agent, first_seed: int, episodes: int) -> np.ndarray:
+    """The first episode's return in each of `episodes` fresh OTHER_ENV envs seeded first_seed,
+    first_seed + 1, ..., stepped in lockstep by hand: each step draws one uniform per env from
+    default_rng(first_seed) and takes the policy's inverse-CDF action."""
+    test_envs = [envs.make_minigrid(OTHER_ENV) for _ in range(episodes)]
+    obs = np.stack([env.reset(seed=first_seed + i)[0] for i, env in enumerate(test_envs)])
+    rng, returns = np.random.default_rng(first_seed), np.zeros(episodes)
+    running = np.ones(episodes, dtype=bool)
+    while running.any():
+        with torch.no_grad():
+            probs = torch.softmax(agent.actor(agent.encoder(torch.as_tensor(obs))), dim=-1)
+        cdf = probs.cumsum(dim=-1).numpy()
+        actions = (cdf < rng.random((episodes, 1)) * cdf[:, -1:]).sum(axis=1)
+        for i in np.flatnonzero(running):
+            obs[i], reward, terminated, truncated, _ = test_envs[i].step(int(actions[i]))
+            returns[i] += reward
+            running[i] = not (terminated or truncated)
+    return returns
+
+
+@pytest.mark.parametrize("script", CROSSING_SCRIPTS)
+def test_another_minigrid_env_trains_and_tests_on_it(other_env_runs, script):
+    """--env-id MiniGrid-Empty-5x5-v0: training and test envs are that env (no layouts), every
+    update runs (RAPID's ranking, DeePS's switch included), the final test is a hand rollout of
+    the final agent on the eval seeds, and the unseen-layout results are empty (NaN)."""
+    run = other_env_runs(script)
+    ns, summary, scalars = run.namespace, run.summary, run.scalars
+    for vec, count in ((ns["train_envs"], 1), (ns["eval_envs"], OTHER_EVAL_EPISODES)):
+        assert [type(env.unwrapped).__name__ for env in vec.envs] == ["EmptyEnv"] * count
+    assert ns["train_envs"].single_observation_space.shape == (envs.CROSSING_OBS_DIM,)
+    steps = list(range(NUM_STEPS, OTHER_TOTAL + 1, NUM_STEPS))
+    for tag in ("losses/policy_loss", "losses/value_loss", "charts/SPS"):
+        assert steps_of(scalars, tag) == steps, tag
+    eval_steps = [OTHER_EVAL_FREQUENCY, OTHER_TOTAL]
+    assert [s for s, _ in summary["eval_curve"]] == eval_steps
+    first_seed = envs.eval_seed(ns["args"].seed, len(eval_steps) - 1, OTHER_EVAL_EPISODES)
+    expected = hand_test_returns(ns["agent"], first_seed, OTHER_EVAL_EPISODES)
+    assert summary["metrics"]["final_test_return"] == pytest.approx(expected.mean(), abs=1e-9)
+    assert summary["metrics"]["final_test_return_std"] == pytest.approx(expected.std(), abs=1e-9)
+    episode_returns = values_at(scalars, "charts/episodic_return")
+    assert summary["metrics"]["num_episodes"] == len(episode_returns) >= OTHER_TOTAL // 100
+    assert summary["unseen_curve"] == [] and not any(t.startswith("eval/unseen") for t in scalars)
+    assert summary["unseen_layout_success"] == summary["unseen_layout_success_greedy"] == {}
+    assert math.isnan(summary["metrics"]["final_unseen_return"])
+    assert math.isnan(summary["metrics"]["final_unseen_return_greedy"])
+    assert summary["unseen_eval_time"] == 0.0 and summary["interrupted"] is False
+    if script in (RAPID, DEEPS):  # episodes ranked (DeePS's: before its switch only)
+        last_ranked = OTHER_SWITCH if script == DEEPS else OTHER_TOTAL
+        ranked = [s for s in steps_of(scalars, "charts/episodic_return") if s <= last_ranked]
+        assert ns["ranking_buffer"].num_episodes == len(ranked) > 0
+    if script == DEEPS:
+        assert dict(scalars["charts/phase"]) == {s: float(s > OTHER_SWITCH) for s in steps}
+        assert steps_of(scalars, "losses/deeps_loss") == [s for s in steps if s > OTHER_SWITCH]
+    if script in (DBC, DEEPS):
+        assert set(summary["diagnostics"]) == GRAD_NORM_TAGS[script] | METRIC_TAGS[script]
+
+
+def test_capture_video_records_each_test_and_changes_no_number(other_env_runs):
+    """--capture-video: one mp4 per test evaluation in videos/, and the run's numbers are those
+    of the same run without it (the recorded episode draws from its own generator)."""
+    plain, recorded = other_env_runs(PPO), other_env_runs(PPO, "--capture-video")
+    videos = sorted((recorded.path / "videos").iterdir())
+    assert [v.name for v in videos] == ["eval-episode-0.mp4", "eval-episode-1.mp4"]
+    for video in videos:
+        data = video.read_bytes()
+        assert data[4:8] == b"ftyp" and len(data) > 1_000, video  # an MP4 container
+    assert not (plain.path / "videos").exists()
+    assert logged(recorded) == logged(plain)
+
+
+@pytest.mark.parametrize("script", CROSSING_SCRIPTS)
+def test_eval_model_evaluates_the_saved_networks_without_training(
+    other_env_runs, script, tmp_path, capsys
+):
+    """--eval-model: the saved run's flags (--feature-dim 32 here is overridden by its 64), this
+    command's run flags (seed, --eval-episodes); one test of the saved agent on eval index 0,
+    logged at step 0 and printed in one line; no training, no summary.json."""
+    trained = other_env_runs(script)
+    model = trained.path / "model.pt"
+    argv = ["--eval-model", str(model), "--feature-dim", "32", "--eval-episodes", "3"]
+    argv += ["--seed", "5", "--run-dir", str(tmp_path), "--run-name", "ev", "--no-progress-bar"]
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        run_in_process(script, argv)
+    assert exit_info.value.code == 0
+    expected = hand_test_returns(trained.namespace["agent"], envs.eval_seed(5, 0, 3), 3)
+    line = capsys.readouterr().out.strip()
+    assert line == (
+        f"{model}: test return {expected.mean():.3f} ({expected.std():.3f}) over 3 episodes; "
+        f"{tmp_path / 'ev'}"
+    )
+    scalars = read_scalars(tmp_path / "ev")
+    assert [s for s, _ in scalars["eval/test_return"]] == [0]
+    assert scalars["eval/test_return"][0][1] == pytest.approx(expected.mean(), abs=1e-6)
+    assert not any(t.startswith("losses/") for t in scalars)
+    assert not (tmp_path / "ev" / "summary.json").exists()
+
+
+def test_eval_model_records_a_video(other_env_runs, tmp_path):
+    model = other_env_runs(PPO).path / "model.pt"
+    argv = ["--eval-model", str(model), "--capture-video", "--eval-episodes", "1"]
+    with pytest.raises(SystemExit) as exit_info:
+        run_in_process(PPO, [*argv, "--run-dir", str(tmp_path), "--run-name", "ev"])
+    assert exit_info.value.code == 0
+    assert [v.name for v in (tmp_path / "ev" / "videos").iterdir()] == ["eval-episode-0.mp4"]
+
+
+def test_unreadable_eval_model_stops_with_one_line(tmp_path):
+    with pytest.raises(SystemExit) as exit_info:
+        run_in_process(
+            RAPID, ["--eval-model", str(tmp_path / "none.pt"), "--run-dir", str(tmp_path)]
+        )
+    message = exit_info.value.code
+    assert message.startswith("error: cannot read --eval-model ") and "\n" not in message
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_stops_after_the_step_with_a_summary(tmp_path):
+    """SIGINT once the first test is printed: the run stops (long before its budget), writes
+    summary.json marked interrupted and scored at its last test, prints one line, exits 130."""
+    argv = ["--env-id", OTHER_ENV, "--total-timesteps", "1000000", "--num-steps", "64"]
+    argv += ["--eval-frequency", "64", "--eval-episodes", "1", *SMALL_MODEL, *RANKING_ARGS]
+    argv += ["--run-dir", str(tmp_path), "--run-name", "c", "--no-progress-bar"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, str(REPO_ROOT / DEEPS), *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    first = proc.stdout.readline()  # "step 64: train ..., test ..."
+    assert first.startswith("step 64: "), first + proc.stderr.read()
+    os.kill(proc.pid, signal.SIGINT)
+    try:
+        rest, stderr = proc.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    assert proc.returncode == 128 + signal.SIGINT == 130, stderr
+    assert "Traceback" not in stderr, stderr
+    stop_lines = [line for line in rest.splitlines() if not line.startswith("step ")]
+    assert len(stop_lines) == 1, rest
+    match = re.fullmatch(r"SIGINT: stopped at step (\d+), last test (\S+); (.+)", stop_lines[0])
+    assert match and match[3] == str(tmp_path / "c"), stop_lines
+    with open(tmp_path / "c" / "summary.json") as f:
+        summary = json.load(f)
+    assert summary["interrupted"] is True
+    stopped_at = int(match[1])
+    assert NUM_STEPS <= stopped_at < 1_000_000 and summary["eval_curve"][-1][0] <= stopped_at
+    assert summary["metrics"]["final_test_return"] == summary["eval_curve"][-1][1]
+    assert match[2] == f"{summary['eval_curve'][-1][1]:.3f}"
+    assert summary["sps"] == pytest.approx(stopped_at / summary["wall_time"])

@@ -6,11 +6,15 @@ distance, metric and loss, against hand values."""
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
+import subprocess
 import sys
 from collections import Counter, defaultdict
-from dataclasses import replace
+from dataclasses import fields, replace
+from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -74,6 +78,93 @@ def test_check_args_names_the_bad_flag(module, field, value):
     assert errors[0].startswith(flag + " must ") and errors[0].endswith(f"got {value}")
 
 
+# Today's ranges: these numeric flags may be 0, every other one must be > 0 (and the seed < 1000,
+# gamma and lambda <= 1, DeePS's target rate in (0, 1]).
+MAY_BE_ZERO = {
+    *("seed", "torch_threads", "gamma", "gae_lambda", "clip_coef", "ent_coef", "vf_coef"),
+    *("return_score_coef", "local_score_coef", "global_score_coef", "imitation_steps"),
+    *("bisim_coef", "transition_coef", "reward_coef", "aggregation_start", "deeps_coef"),
+}
+UPPER_BOUNDS = {"seed": 999, "gamma": 1.0, "gae_lambda": 1.0, "deeps_target_tau": 1.0}
+
+
+@by_name(PPO_MODULES)
+def test_every_numeric_flag_has_its_range(module):
+    """Each numeric flag alone at -1, at 0 and just past its upper bound: exactly one error, naming
+    it, where the value is out of range (num_minibatches stays a divisor of the batch)."""
+    numeric = [
+        f.name for f in fields(module.Args) if type(getattr(module.Args(), f.name)) in (int, float)
+    ]
+    assert {"seed", "total_timesteps", "learning_rate", "eval_episodes"} <= set(numeric)
+    for name in numeric:
+        cases = {-1: False, 0: name in MAY_BE_ZERO}
+        if name in UPPER_BOUNDS:
+            bound = UPPER_BOUNDS[name]
+            cases.update({bound: True, bound + (1 if name == "seed" else 0.01): False})
+        for value, valid in cases.items():
+            errors = module.check_args(replace(module.Args(), **{name: value}))
+            if valid:
+                assert errors == [], (name, value, errors)
+            else:
+                assert len(errors) == 1, (name, value, errors)
+                assert errors[0].startswith(f"--{name.replace('_', '-')} must "), errors
+
+
+class BoxActionImageEnv(gym.Env):
+    """MiniGrid's observation layout with a continuous action: not something PPO here can act in."""
+
+    observation_space = gym.spaces.Dict(
+        {"image": gym.spaces.Box(0, 255, (7, 7, 3), dtype=np.uint8)}
+    )
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+
+    def __init__(self, render_mode=None):
+        self.render_mode = render_mode
+
+
+gym.register("DeePSTest-BoxActionImage-v0", entry_point=BoxActionImageEnv)
+
+
+@by_name(PPO_MODULES)
+def test_check_args_of_another_env(module):
+    """Another MiniGrid env passes; an unknown id, an env without MiniGrid's view or with a
+    continuous action, and the crossing-only flags get one message each naming --env-id or
+    the flag."""
+
+    def check(env_id, **kwargs):
+        return module.check_args(replace(module.Args(), env_id=env_id, **kwargs))
+
+    assert check("MiniGrid-Empty-5x5-v0") == []
+    assert check("MiniGrid-DoorKey-5x5-v0") == []
+    [error] = check("MiniGrid-NoSuchEnv-v0")
+    assert error.startswith("--env-id MiniGrid-NoSuchEnv-v0: ") and "\n" not in error
+    [error] = check("CartPole-v1")
+    assert error.startswith("--env-id CartPole-v1: needs MiniGrid's 7x7x3 image view")
+    [error] = check("DeePSTest-BoxActionImage-v0")
+    assert error.startswith("--env-id DeePSTest-BoxActionImage-v0: needs a Discrete action")
+    errors = check("MiniGrid-Empty-5x5-v0", unseen_eval_frequency=10, unseen_eval_episodes=2)
+    assert errors == [
+        f"--unseen-eval-{flag} applies to {envs.CROSSING_ID} only"
+        for flag in ("frequency", "episodes")
+    ]
+
+
+@by_name(PPO_MODULES)
+def test_code_version_is_the_commit_or_the_files_hash(module):
+    """The commit when the script and envs.py are tracked and unmodified, else "sha256:" and
+    the first 16 hex digits of the hash of the two files' bytes."""
+    paths = [module.__file__, envs.__file__]
+    git = ["git", "-C", str(Path(module.__file__).parent)]
+    tracked = subprocess.run([*git, "ls-files", "--error-unmatch", *paths], capture_output=True)
+    clean = subprocess.run([*git, "diff", "--quiet", "HEAD", "--", *paths])
+    if tracked.returncode == 0 and clean.returncode == 0:
+        commit = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True)
+        assert module.code_version() == commit.stdout.strip()[:12]
+    else:
+        digest = hashlib.sha256(b"".join(Path(p).read_bytes() for p in paths)).hexdigest()
+        assert module.code_version() == "sha256:" + digest[:12]
+
+
 @by_name(PPO_MODULES)
 def test_check_args_minibatches_must_divide_the_batch(module):
     errors = module.check_args(replace(module.Args(), num_envs=3, num_steps=10, num_minibatches=4))
@@ -91,7 +182,7 @@ def test_same_step_autoreset_has_no_phantom_step(module):
     the new episode's first one (a fresh reset of the new layout), info["final_obs"] the final
     one, and every layout drawn is a training layout (all 10 appear over ~100 episodes)."""
     max_steps = (2, 3)  # short episodes: MiniGrid truncates at step_count >= max_steps
-    vec = module.make_vector_env([envs.TRAIN_LAYOUTS] * 2)
+    vec = module.make_vector_env(module.Args(), [envs.TRAIN_LAYOUTS] * 2)
     refs = [envs.make_crossing(envs.TRAIN_LAYOUTS) for _ in max_steps]
     for env, ref, limit in zip(vec.envs, refs, max_steps):
         assert env.env.layouts == envs.TRAIN_LAYOUTS  # RecordEpisodeStatistics(LayoutSampler)
@@ -138,7 +229,7 @@ def test_evaluate_on_the_test_layouts():
     """One return per eval env, of its first episode: 0, or 1 - 0.9 t / 12 for the goal reached
     at step t of the 12-step limit; the eval envs show only their test layout."""
     layouts = [(k,) for k in envs.TEST_LAYOUTS for _ in range(2)]
-    eval_envs = ppo_crossing.make_vector_env(layouts)
+    eval_envs = ppo_crossing.make_vector_env(ppo_crossing.Args(), layouts)
     for env in eval_envs.envs:
         env.unwrapped.max_steps = 12
     torch.manual_seed(0)

@@ -51,9 +51,9 @@ def reference_cartpole_step(state, action):
     )
 
 
-def cartpole(**kwargs) -> envs.NoisySparseCartPoleEnv:
+def cartpole(**kwargs) -> gym.Env:
     """A bare (unwrapped) cart-pole env, already reset with a fixed seed."""
-    env = envs.NoisySparseCartPoleEnv(**kwargs)
+    env = envs.noisy_sparse_cartpole(**kwargs)
     env.reset(seed=0)
     return env
 
@@ -132,7 +132,7 @@ def test_physics_step_matches_classic_equations(state, action):
     obs, *_ = step_from(env, state, action)
     expected = reference_cartpole_step(state, action)
     np.testing.assert_allclose(obs[:4], expected, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(env.state, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(env.unwrapped.state, expected, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize(("action", "clipped"), [(5.0, 1.0), (1.3, 1.0), (-3.0, -1.0)])
@@ -165,7 +165,7 @@ def test_termination_thresholds():
 
 
 def test_reset_state_is_uniform_small():
-    env = envs.NoisySparseCartPoleEnv(noise_dims=0)
+    env = envs.noisy_sparse_cartpole(noise_dims=0)
     starts = np.stack([env.reset(seed=s)[0] for s in range(200)])
     assert np.all(np.abs(starts) <= 0.05)
     assert starts.std(axis=0).min() > 0.02  # actually spread out, not constant
@@ -241,13 +241,13 @@ def test_terminating_step_pays_reward(state, randomize):
 
 
 def test_dense_reward_when_sparsity_is_one():
-    env = envs.NoisySparseCartPoleEnv(sparsity=1.0, noise_dims=0)
+    env = envs.noisy_sparse_cartpole(sparsity=1.0, noise_dims=0)
     _, rewards = rollout(env, 1000, seed=1)
     np.testing.assert_array_equal(rewards, np.ones_like(rewards))
 
 
 def test_randomized_rewards_are_uniform_around_one():
-    env = envs.NoisySparseCartPoleEnv(sparsity=1.0, noise_dims=0, randomize_rewards=True)
+    env = envs.noisy_sparse_cartpole(sparsity=1.0, noise_dims=0, randomize_rewards=True)
     _, rewards = rollout(env, 5000, seed=2)
     assert rewards.min() >= 0.5
     assert rewards.max() <= 1.5
@@ -284,7 +284,7 @@ def test_observation_shape_and_dtype(noise_dims, noise):
 
 
 def test_zero_noise_dims_are_exactly_zero():
-    env = envs.NoisySparseCartPoleEnv(noise=0.0, noise_dims=8)
+    env = envs.noisy_sparse_cartpole(noise=0.0, noise_dims=8)
     observations, _ = rollout(env, 300, seed=3)
     assert np.all(observations[:, 4:] == 0.0)
     assert np.any(observations[:, :4] != 0.0)
@@ -292,7 +292,7 @@ def test_zero_noise_dims_are_exactly_zero():
 
 def test_noise_dims_have_requested_std_and_are_fresh():
     sigma = 0.5
-    env = envs.NoisySparseCartPoleEnv(noise=sigma, noise_dims=8)
+    env = envs.noisy_sparse_cartpole(noise=sigma, noise_dims=8)
     observations, _ = rollout(env, 600, seed=4, hold_state=np.zeros(4))
     noise = observations[:, 4:]
     assert abs(noise.std() - sigma) < 0.05 * sigma
@@ -364,7 +364,7 @@ def test_registered_and_truncates_at_200_steps():
     env = gym.make("NoisySparseCartPole-v0")
     assert env.spec.id == envs.CARTPOLE_ID
     assert env.spec.max_episode_steps == 200
-    assert isinstance(env.unwrapped, envs.NoisySparseCartPoleEnv)
+    assert isinstance(env.unwrapped, envs.SparseCartPoleEnv)
     env.reset(seed=0)
     for t in range(1, 201):
         # Hold the pole upright so the episode can only end by the time limit.
@@ -374,10 +374,17 @@ def test_registered_and_truncates_at_200_steps():
     assert reward == 1.0
 
 
+def distractors(env: gym.Env) -> envs.DistractorDimensions:
+    """The DistractorDimensions wrapper inside ``env``'s chain of wrappers."""
+    while not isinstance(env, envs.DistractorDimensions):
+        env = env.env
+    return env
+
+
 def test_make_cartpole_passes_arguments():
     env = envs.make_cartpole(sparsity=0.3, noise=0.2, noise_dims=5, randomize_rewards=True)
-    base = env.unwrapped
-    assert (base.sparsity, base.noise, base.noise_dims, base.randomize_rewards) == (
+    base, noise = env.unwrapped, distractors(env)
+    assert (base.sparsity, noise.noise, noise.noise_dims, base.randomize_rewards) == (
         0.3,
         0.2,
         5,
@@ -391,8 +398,8 @@ def test_eval_cartpole_is_dense_and_keeps_noise(noise, noise_dims):
     env = envs.make_eval_cartpole(noise=noise, noise_dims=noise_dims)
     base = env.unwrapped
     assert base.sparsity == 1.0
-    assert base.noise == noise
-    assert base.noise_dims == noise_dims
+    assert distractors(env).noise == noise
+    assert distractors(env).noise_dims == noise_dims
     assert base.randomize_rewards is False
     assert env.spec.max_episode_steps == 200
     assert env.observation_space.shape == (4 + noise_dims,)
@@ -420,7 +427,7 @@ def test_eval_cartpole_is_dense_and_keeps_noise(noise, noise_dims):
 )
 def test_bad_cartpole_arguments_raise(kwargs, name):
     with pytest.raises(ValueError, match=name):
-        envs.NoisySparseCartPoleEnv(**kwargs)
+        envs.noisy_sparse_cartpole(**kwargs)
     with pytest.raises(ValueError, match=name):
         envs.make_cartpole(**kwargs)
 
@@ -458,7 +465,7 @@ def minigrid_view(env: gym.Env) -> np.ndarray:
 
 
 def test_numpy_view_equals_minigrids_at_every_step():
-    """envs.CrossingEnv's numpy view against MiniGrid's gen_obs: every step (turns in all four
+    """envs.crossing_env_class()'s numpy view against MiniGrid's gen_obs: every step (turns in all four
     directions, walls cut at the grid's edge, episode ends) of random episodes on all 42 layouts,
     and the reset observations."""
     checked = 0
@@ -484,7 +491,7 @@ def test_stock_crossing_env_is_minigrids_own_with_the_same_observations():
     observations on the same seed and actions as the scripts' numpy-view env."""
     fast, stock = (envs.make_crossing(env_id=i) for i in (envs.FAST_CROSSING_ID, envs.CROSSING_ID))
     assert type(stock.unwrapped) is minigrid.envs.CrossingEnv
-    assert isinstance(fast.unwrapped, envs.CrossingEnv)
+    assert isinstance(fast.unwrapped, envs.crossing_env_class())
     (obs_a, _), (obs_b, _) = fast.reset(seed=3), stock.reset(seed=3)
     np.testing.assert_array_equal(obs_a, obs_b)
     for action in np.random.default_rng(0).integers(0, 3, 60):
@@ -590,40 +597,6 @@ def test_crossing_observation_is_flat_raw_image():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_code_version_names_the_commit_and_marks_changes(tmp_path, monkeypatch):
-    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
-
-    def commit(path: str, text: str) -> str:
-        (tmp_path / path).write_text(text)
-        subprocess.run([*git, "add", path], check=True)
-        subprocess.run([*git, "commit", "-q", "-m", path], check=True)
-        return subprocess.run(
-            [*git, "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-
-    try:
-        subprocess.run([*git, "init", "-q"], check=True)
-    except (OSError, subprocess.CalledProcessError):
-        pytest.skip("git is not available")
-    monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))  # read that folder
-    assert envs.code_version() is None  # a repository without a commit
-    head = commit("envs.py", "X = 1\n")
-    assert envs.code_version() == head and len(head) == 12
-    (tmp_path / "untracked.py").write_text("not part of the commit")
-    assert envs.code_version() == head  # untracked files do not count
-    head = commit("README.md", "docs")
-    (tmp_path / "README.md").write_text("edited docs")
-    assert envs.code_version() == head  # nor do documentation edits
-    (tmp_path / "envs.py").write_text("X = 2\n")
-    assert envs.code_version() == head + "-dirty"
-
-
-def test_code_version_outside_git_is_none(tmp_path, monkeypatch):
-    monkeypatch.setattr(envs, "__file__", str(tmp_path / "envs.py"))
-    monkeypatch.setenv("GIT_CEILING_DIRECTORIES", str(tmp_path.parent))  # no repository above
-    assert envs.code_version() is None
-
-
 def test_eval_seeds_are_disjoint_across_runs_evaluations_and_streams():
     """No two evaluation episodes of a five-seed grid share a seed: the cart-pole's 26
     evaluations of 10 episodes, the crossing's 31 test evaluations of 30 (stream 0) and 7
@@ -650,46 +623,60 @@ def test_eval_seeds_are_disjoint_across_runs_evaluations_and_streams():
 # ---------------------------------------------------------------------------------------------
 
 
-def test_check_finite_names_the_loss():
-    import torch
-
-    assert envs.check_finite({"value_loss": torch.tensor(0.5)}, 7) == {"value_loss": 0.5}
-    with pytest.raises(FloatingPointError, match="'policy_loss' became nan at step 7"):
-        envs.check_finite(
-            {"value_loss": torch.tensor(0.5), "policy_loss": torch.tensor(float("nan"))}, 7
-        )
+# ---------------------------------------------------------------------------------------------
+# Distractor dimensions on any env
+# ---------------------------------------------------------------------------------------------
 
 
-def test_divergence_names_the_first_nonfinite_loss():
-    import torch
+def test_distractors_on_another_env_are_its_generators_next_normals():
+    """On Pendulum-v1 the appended values are the env generator's next N(0, sigma^2) draws
+    after each reset and step (computed here from a copy of that generator)."""
+    import copy
 
-    finite = {"qf1_loss": torch.tensor(3.0), "actor_loss": torch.tensor(-1e30)}
-    assert envs.divergence(finite, 5) is None
-    losses = {**finite, "qf2_loss": torch.tensor(float("inf")), "x": torch.tensor(float("nan"))}
-    assert envs.divergence(losses, 5) == "loss 'qf2_loss' became inf at step 5"
-
-
-def test_invalid_flags_names_each_bad_flag_and_checks_torch_threads():
-    args = envs.RunArgs(seed=-3, torch_threads=-1)
-    errors = envs.invalid_flags(args, {"seed": envs.POSITIVE, "cuda": envs.UNIT_INTERVAL})
-    assert errors == ["--torch-threads must be >= 0, got -1", "--seed must be > 0, got -3"]
-    assert envs.invalid_flags(envs.RunArgs(), {"seed": envs.POSITIVE}) == []
-
-
-def test_start_run_seeds_torch_and_numpy_and_names_the_run(tmp_path):
-    import torch
-
-    args = envs.RunArgs(seed=5, run_dir=str(tmp_path), torch_threads=1)
-    name, path, writer, device = envs.start_run(args, "Env-v0")
-    first = (torch.rand(3), np.random.rand(3))
-    writer.close()
-    assert name.startswith("Env-v0__run__5__") and path == str(tmp_path / name)
-    assert device.type in ("cpu", "cuda") and torch.get_num_threads() == 1
-    envs.start_run(envs.RunArgs(seed=5, run_dir=str(tmp_path), run_name="b"), "Env-v0")[2].close()
-    assert torch.equal(torch.rand(3), first[0]) and np.array_equal(np.random.rand(3), first[1])
+    env = envs.DistractorDimensions(gym.make("Pendulum-v1"), noise=2.0, noise_dims=5)
+    assert env.observation_space.shape == (3 + 5,) and env.observation_space.dtype == np.float32
+    assert np.isinf(env.observation_space.high[3:]).all()
+    np.testing.assert_array_equal(env.observation_space.high[:3], [1.0, 1.0, 8.0])
+    inner = env.env
+    obs, _ = env.reset(seed=4)
+    rng = copy.deepcopy(inner.unwrapped.np_random)  # after the noise draw of the reset
+    for _ in range(3):
+        state_before = copy.deepcopy(inner.unwrapped.np_random)
+        obs, *_ = env.step(np.array([0.5], dtype=np.float32))
+        expected_noise = state_before.normal(0.0, 2.0, size=5)
+        np.testing.assert_array_equal(obs[3:], expected_noise.astype(np.float32))
+        np.testing.assert_allclose(obs[:3], inner.unwrapped._get_obs(), rtol=1e-6)
+        assert obs.dtype == np.float32
+    assert not np.array_equal(rng.normal(size=5), obs[3:])  # fresh values, not a repeat
 
 
-def test_write_summary_leaves_one_whole_file(tmp_path):
-    envs.write_summary(str(tmp_path), {"metrics": {"x": 1.5}})
-    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]
-    assert "1.5" in (tmp_path / "summary.json").read_text()
+def test_zero_distractor_noise_appends_zeros_and_draws_nothing():
+    import copy
+
+    env = envs.DistractorDimensions(gym.make("Pendulum-v1"), noise=0.0, noise_dims=4)
+    env.reset(seed=0)
+    before = copy.deepcopy(env.unwrapped.np_random).random()
+    obs, *_ = env.step(np.zeros(1, dtype=np.float32))
+    np.testing.assert_array_equal(obs[3:], np.zeros(4))
+    assert env.unwrapped.np_random.random() == before  # the generator did not move
+
+
+def test_distractors_need_a_flat_box_observation():
+    import minigrid  # noqa: F401, F811
+
+    with pytest.raises(ValueError, match="flat Box"):
+        envs.DistractorDimensions(gym.make("MiniGrid-Empty-5x5-v0"), 1.0, 2)
+
+
+def test_cartpole_renders_an_rgb_frame_whose_cart_follows_x():
+    env = envs.make_cartpole(render_mode="rgb_array")
+    env.reset(seed=0)
+    frames = []
+    for x in (-1.5, 1.5):
+        env.unwrapped.state = np.array([x, 0.0, 0.0, 0.0])
+        frame = env.render()
+        assert frame.shape == (400, 600, 3) and frame.dtype == np.uint8
+        cart_columns = np.flatnonzero((frame[280:300] == (60, 60, 60)).all(axis=-1).any(axis=0))
+        frames.append(cart_columns.mean())
+    assert frames[0] < 300 < frames[1]  # left of the centre, then right of it
+    assert envs.make_cartpole().unwrapped.render() is None  # no render mode: no frame

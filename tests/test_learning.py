@@ -5,11 +5,7 @@ numbers in each docstring), so they test that the update learns, not a tuned out
 
 from __future__ import annotations
 
-import gymnasium as gym
-import minigrid  # noqa: F401  (registers the MiniGrid envs)
 from conftest import SAC, run_in_process
-
-import envs
 
 
 def test_sac_learns_the_dense_cartpole(tmp_path):
@@ -24,18 +20,26 @@ def test_sac_learns_the_dense_cartpole(tmp_path):
     assert summary["metrics"]["final_eval_return"] > 50.0, summary["eval_curve"]
 
 
-def test_ppo_learns_an_empty_grid(tmp_path, monkeypatch):
-    """ppo_crossing.py on MiniGrid-Empty-5x5 (same 147-value view, 7 actions) instead of the
-    crossing layouts, 16,384 steps. A uniform random policy's return is 0.18 on average (300
-    episodes); seeds 1 and 2 reach train returns of 0.91 and 0.94, test returns of 0.92 and 0.93."""
-    monkeypatch.setattr(
-        envs,
-        "make_crossing",
-        lambda layouts=envs.TRAIN_LAYOUTS: envs.FlatImageObservation(
-            gym.make("MiniGrid-Empty-5x5-v0")
-        ),
-    )
+def test_sac_learns_another_continuous_control_task(tmp_path):
+    """Pendulum-v1 through --env-id (torque rescaled to [-1, 1], no distractors), 4,000 steps.
+    The evaluation return right after the first 1,000 updates is -1,502 and -1,844 on seeds 1
+    and 2; at step 4,000 they reach -890 and -916. The threshold sits halfway."""
     argv = [
+        *("--env-id", "Pendulum-v1", "--noise-dims", "0", "--total-timesteps", "4000"),
+        *("--learning-starts", "1000", "--batch-size", "128", "--hidden-dim", "64"),
+        *("--eval-frequency", "1000", "--eval-episodes", "5", "--seed", "1"),
+        *("--no-progress-bar", "--run-dir", str(tmp_path)),
+    ]
+    summary = run_in_process(SAC, argv)["summary"]
+    assert summary["metrics"]["final_eval_return"] > -1200.0, summary["eval_curve"]
+
+
+def test_ppo_learns_an_empty_grid(tmp_path):
+    """ppo_crossing.py on MiniGrid-Empty-5x5 (same 147-value view, 7 actions) through --env-id,
+    16,384 steps. A uniform random policy's return is 0.18 on average (300 episodes); seeds 1
+    and 2 reach train returns of 0.91 and 0.94, test returns of 0.92 and 0.93."""
+    argv = [
+        *("--env-id", "MiniGrid-Empty-5x5-v0"),
         *("--total-timesteps", "16384", "--eval-frequency", "16384"),
         *("--eval-episodes", "5", "--no-progress-bar", "--run-dir", str(tmp_path)),
     ]

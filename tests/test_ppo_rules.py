@@ -289,7 +289,9 @@ def test_one_iteration_of_the_loop_matches_the_update(config, tmp_path, monkeypa
     holds 12 episode ends and RAPID (and DeePS before its switch) imitates 12 episodes."""
     script, extra = LOOP_CONFIGS[config]
     monkeypatch.setattr(
-        envs, "make_crossing", lambda layouts=envs.TRAIN_LAYOUTS: CycleEnv(5, 0.75, "truncated")
+        envs,
+        "make_crossing",
+        lambda layouts=envs.TRAIN_LAYOUTS, **_: CycleEnv(5, 0.75, "truncated"),
     )
     argv = [
         *("--total-timesteps", "64", "--num-steps", "64", "--num-minibatches", "2"),

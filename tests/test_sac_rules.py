@@ -425,7 +425,7 @@ def test_time_limit_ends_are_stored_as_not_done(script, thousand_steps):
     where the stored next state is beyond the cart-pole's termination thresholds."""
     rb = thousand_steps(script)["rb"]
     state = rb.next_obs[: rb.size, :4]
-    theta_limit = envs.NoisySparseCartPoleEnv.theta_threshold_radians
+    theta_limit = envs.SparseCartPoleEnv.theta_threshold_radians
     terminal = (np.abs(state[:, 0]) > 2.4) | (np.abs(state[:, 2]) > theta_limit)
     np.testing.assert_array_equal(rb.dones[: rb.size, 0], terminal.astype(np.float32))
     ends = np.flatnonzero(np.any(rb.next_obs[: rb.size - 1] != rb.obs[1 : rb.size], axis=1))

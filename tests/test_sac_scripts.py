@@ -123,7 +123,7 @@ def test_summary_metrics(tiny_runs, config):
     assert metrics["final_eval_return"] == summary["eval_curve"][-1][1]
     assert metrics["best_eval_return"] == max(v for _, v in summary["eval_curve"])
     assert summary["sps"] == pytest.approx(TOTAL_STEPS / summary["wall_time"])
-    assert summary["code_version"] == envs.code_version()  # the checkout the tests run in
+    assert summary["code_version"] == MODULES[script].code_version()  # what ran
     for name in SCRIPT_LOSSES[script]:
         assert math.isfinite(metrics[f"final_{name}"]), name
     assert summary["args"]["noise"] == NOISE

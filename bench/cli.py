@@ -78,6 +78,13 @@ def main(argv: Optional[list[str]] = None) -> int:
         write_diagnostics_report(cmd.experiment, cmd.root, cmd.out_dir)
         return 0
     if isinstance(cmd, ReportOptions):
+        if cmd.experiment == "mujoco-distractors":  # its scores are not the cart-pole's 0 .. 200
+            print(
+                "error: the mujoco-distractors report (per task and setting, and the drop from no "
+                "distractors to 32 dimensions) is not written yet; `run` and `diagnostics` work",
+                file=sys.stderr,
+            )
+            return 2
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
     if isinstance(cmd, SpeedOptions):

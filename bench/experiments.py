@@ -11,6 +11,8 @@ The project's extensions (not the paper's), sigma in {1, 2, 4} with 8 noise dime
 sigma = 1 with 32:
   noise-frontier        SAC and DeePS at alpha_0 = 1, and DeePS, on the sparse reward
   randomized-frontier   SAC, DBC, DeePS with randomized rewards
+  mujoco-distractors    SAC, DBC, DeePS and DeePS model only on HalfCheetah-v5 and Walker2d-v5,
+                        without distractors and with 32 N(0, 1) distractor dimensions
 """
 
 from __future__ import annotations
@@ -23,7 +25,12 @@ from typing import Literal, Optional
 
 PROJECT_DIR = Path(__file__).resolve().parents[1]  # the training scripts' folder
 Experiment = Literal[
-    "sparse-cartpole", "randomized-cartpole", "crossing", "noise-frontier", "randomized-frontier"
+    "sparse-cartpole",
+    "randomized-cartpole",
+    "crossing",
+    "noise-frontier",
+    "randomized-frontier",
+    "mujoco-distractors",
 ]
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's sigma grid
 # The project's extension (not the paper's): where on the noise axis each method breaks.
@@ -110,6 +117,33 @@ METHODS["randomized-frontier"] = {
         for m, (label, script, flags) in _RANDOMIZED_BASE.items()
     },
 }
+# MuJoCo locomotion with distractors (SPEC 12): a standard SAC's values where the scripts have
+# the flag (CleanRL's sac_continuous_action.py), no initial burst, 100,000 steps.
+MUJOCO_FLAGS = (
+    "--batch-size 256 --q-lr 1e-3 --policy-lr 3e-4 --init-alpha 1.0 --learning-starts 5000 "
+    "--no-initial-burst --buffer-size 1000000 --tau 0.005 --target-network-frequency 1 "
+    "--eval-frequency 5000 --eval-episodes 10"
+)
+MUJOCO_TASKS = {
+    "halfcheetah": ("HalfCheetah", "HalfCheetah-v5"),
+    "walker2d": ("Walker2d", "Walker2d-v5"),
+}
+_MUJOCO_BASE = {
+    "sac": ("SAC", "sac_continuous_cartpole.py", ""),
+    "dbc": ("DBC", "dbc_sac.py", ""),
+    "deeps": ("DeePS", "deeps_sac.py", ""),
+    "deeps-model-only": ("DeePS, model only", "deeps_sac.py", "--deeps-coef 0"),
+}
+METHODS["mujoco-distractors"] = {
+    f"{m}-{task}{suffix}": (
+        f"{label}, {task_label}{label_suffix}",
+        script,
+        f"--env-id {env_id} {MUJOCO_FLAGS} --noise-dims {dims} {flags}".strip(),
+    )
+    for task, (task_label, env_id) in MUJOCO_TASKS.items()
+    for suffix, label_suffix, dims in (("", "", 0), ("-32d", ", 32 dims", 32))
+    for m, (label, script, flags) in _MUJOCO_BASE.items()
+}
 # The experiments that lay methods along the noise axis (a frontier plot beside the per-run table).
 FRONTIER_EXPERIMENTS = ("noise-frontier", "randomized-frontier")
 
@@ -119,6 +153,10 @@ METHOD_NOISE_LEVELS = {
     for experiment in FRONTIER_EXPERIMENTS
 }
 DEFAULT_NOISE_LEVELS = {experiment: FRONTIER_NOISE_LEVELS for experiment in FRONTIER_EXPERIMENTS}
+# The distractors are N(0, 1); the methods without them append none (--noise-dims 0).
+DEFAULT_NOISE_LEVELS["mujoco-distractors"] = (1.0,)
+# Run lengths other than the scripts' own (50,000 SAC-family steps): --total-timesteps overrides.
+DEFAULT_TOTAL_TIMESTEPS = {"mujoco-distractors": 100_000}
 
 # Points that two experiments share: a frontier's methods at sigma = 1 with 8 noise dimensions
 # are those of the paper's grid on the same task (same script, flags and noise, so the same
@@ -150,10 +188,12 @@ PAPER_RESULTS = {
     "use the initial temperature 0.01; the alpha_0 = 1 rows are a standard SAC's.",
     "randomized-frontier": "none: this experiment is the project's extension. The paper's "
     "randomized-reward grid stops at sigma = 1 with 8 noise dimensions.",
+    "mujoco-distractors": "none: this experiment is the project's extension. The paper's "
+    "continuous-control evidence is the cart-pole alone.",
 }
 
 PAPER_EXPERIMENTS = ("sparse-cartpole", "randomized-cartpole", "crossing")
-EXTENSIONS = FRONTIER_EXPERIMENTS  # the project's own experiments, not the paper's
+EXTENSIONS = (*FRONTIER_EXPERIMENTS, "mujoco-distractors")  # the project's own, not the paper's
 
 
 @dataclass(frozen=True)
@@ -210,8 +250,9 @@ def build_grid(
                 command = [python, script_path, *flags.split(), "--seed", str(seed)]
                 if noise is not None:
                     command += ["--noise", str(float(noise))]
-                if total_timesteps is not None:
-                    command += ["--total-timesteps", str(total_timesteps)]
+                steps = total_timesteps or DEFAULT_TOTAL_TIMESTEPS.get(experiment)
+                if steps is not None:
+                    command += ["--total-timesteps", str(steps)]
                 command += ["--run-dir", str(out), "--run-name", name]
                 jobs.append(
                     Job(

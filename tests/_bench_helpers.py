@@ -146,12 +146,42 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
 }
 
 
+# mujoco-distractors (SPEC 12): CleanRL's SAC values, no burst, 0 or 32 distractor dimensions.
+MUJOCO = (
+    *("--batch-size", "256", "--q-lr", "1e-3", "--policy-lr", "3e-4", "--init-alpha", "1.0"),
+    *("--learning-starts", "5000", "--no-initial-burst", "--buffer-size", "1000000"),
+    *("--tau", "0.005", "--target-network-frequency", "1", "--eval-frequency", "5000"),
+    *("--eval-episodes", "10"),
+)
+MUJOCO_ATTRS = {
+    **{"batch_size": 256, "q_lr": 1e-3, "policy_lr": 3e-4, "init_alpha": 1.0, "tau": 0.005},
+    **{"learning_starts": 5000, "initial_burst": False, "buffer_size": 1_000_000},
+    **{"target_network_frequency": 1, "eval_frequency": 5000, "eval_episodes": 10},
+    **{"lr_decay": 1.0, "sparsity": 0.01, "randomize_rewards": False},
+}
+GRIDS["mujoco-distractors"] = {
+    f"{method}-{task}{suffix}": (
+        script,
+        ("--env-id", env_id, *MUJOCO, "--noise-dims", str(dims), *extra),
+        {**MUJOCO_ATTRS, "env_id": env_id, "noise_dims": dims, **attrs},
+    )
+    for task, env_id in (("halfcheetah", "HalfCheetah-v5"), ("walker2d", "Walker2d-v5"))
+    for suffix, dims in (("", 0), ("-32d", 32))
+    for method, script, extra, attrs in (
+        ("sac", "sac_continuous_cartpole.py", (), {}),
+        ("dbc", "dbc_sac.py", (), {"bisim_coef": 0.5}),
+        ("deeps", "deeps_sac.py", (), {"deeps_coef": 0.5}),
+        ("deeps-model-only", "deeps_sac.py", ("--deeps-coef", "0"), {"deeps_coef": 0.0}),
+    )
+}
+
 SETTINGS = {
     "sparse-cartpole": NOISES,
     "randomized-cartpole": NOISES,
     "crossing": (None,),
     "noise-frontier": (1.0, 2.0, 4.0),
     "randomized-frontier": (1.0, 2.0, 4.0),
+    "mujoco-distractors": (1.0,),
 }
 
 
@@ -197,8 +227,8 @@ def expected_options(experiment, method, noise, seed, run_dir, steps=None) -> di
     out = {**options(GRIDS[experiment][method][1]), "--seed": str(seed)}
     if noise is not None:
         out["--noise"] = str(float(noise))
-    if steps is not None:
-        out["--total-timesteps"] = str(steps)
+    if steps is not None or experiment == "mujoco-distractors":  # its runs are 100,000 steps
+        out["--total-timesteps"] = str(steps or 100_000)
     name = expected_name(method, noise, seed, steps)
     return {**out, "--run-dir": str(run_dir), "--run-name": name}
 

@@ -100,7 +100,7 @@ def test_main_rejects_no_workers(workers, capsys, tmp_path):
     assert not (tmp_path / "crossing").exists()  # nothing ran
 
 
-@pytest.mark.parametrize("experiment", list(GRIDS))
+@pytest.mark.parametrize("experiment", [e for e in GRIDS if e != "mujoco-distractors"])
 def test_report_without_runs_exits_with_an_error(experiment, tmp_path):
     (tmp_path / "bench" / experiment / "logs").mkdir(parents=True)
     with pytest.raises(SystemExit) as exit_info:
@@ -142,7 +142,9 @@ def test_run_help_lists_the_methods_of_each_experiment(capsys):
 def test_experiment_help_says_which_experiments_are_the_papers(subcommand, capsys):
     text = help_of(subcommand, capsys)
     assert "the paper's (sparse-cartpole, randomized-cartpole, crossing)" in text
-    assert "the project's extensions (noise-frontier, randomized-frontier)" in text
+    assert (
+        "the project's extensions (noise-frontier, randomized-frontier, mujoco-distractors)" in text
+    )
 
 
 def test_the_seeds_default_is_the_one_the_readme_states(capsys):
@@ -162,3 +164,9 @@ def test_benchmark_py_and_deeps_bench_run_the_cli(tmp_path):
     assert line.endswith("ppo_crossing.py --seed 1 --run-dir r/crossing --run-name ppo__seed1")
     pyproject = (REPO_ROOT / "pyproject.toml").read_text()
     assert '[project.scripts]\ndeeps-bench = "bench.cli:main"\n' in pyproject
+
+
+def test_the_mujoco_report_is_refused_until_it_exists(capsys):
+    """Its returns are not the cart-pole's 0 .. 200, so the generic report would mislabel them."""
+    assert cli.main(["report", "--experiment", "mujoco-distractors"]) == 2
+    assert "mujoco-distractors report" in capsys.readouterr().err

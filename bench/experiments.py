@@ -18,6 +18,7 @@ sigma = 1 with 32:
 from __future__ import annotations
 
 import os
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -209,6 +210,18 @@ class Job:
     log_path: Path
 
 
+def learning_starts(script: str, flags: str) -> Optional[int]:
+    """The step a SAC-family run starts learning at: its `--learning-starts` flag, else the
+    script's default (read from its Args); None for a script without one (the PPO family)."""
+    given = re.search(r"--learning-starts (\d+)", flags)
+    if given:
+        return int(given.group(1))
+    default = re.search(
+        r"^    learning_starts: int = ([\d_]+)$", (PROJECT_DIR / script).read_text(), re.M
+    )
+    return int(default.group(1).replace("_", "")) if default else None
+
+
 def run_name(method: str, noise: Optional[float], seed: int, total_timesteps: Optional[int]) -> str:
     name = method if noise is None else f"{method}__noise{float(noise)}"
     name += f"__seed{seed}"
@@ -253,6 +266,11 @@ def build_grid(
                 steps = total_timesteps or DEFAULT_TOTAL_TIMESTEPS.get(experiment)
                 if steps is not None:
                     command += ["--total-timesteps", str(steps)]
+                starts = learning_starts(script, flags)
+                if total_timesteps is not None and starts is not None and starts > steps:
+                    # a smaller sweep shorter than the run's random steps learns at its last step
+                    # (the scripts refuse --learning-starts above --total-timesteps)
+                    command += ["--learning-starts", str(steps)]
                 command += ["--run-dir", str(out), "--run-name", name]
                 jobs.append(
                     Job(

@@ -41,7 +41,8 @@ class RunOptions:
     ] = None
     """cartpole noise levels"""
     total_timesteps: Annotated[Optional[int], _hint("STEPS", "each script's own")] = None
-    """override every script's run length (for a smaller sweep; the run names record it)"""
+    """override every script's run length (for a smaller sweep; the run names record it; a
+    SAC-family run shorter than its --learning-starts then starts learning at its last step)"""
     methods: Annotated[
         Optional[tuple[str, ...]], _hint("METHOD [METHOD ...]", "all", METHODS_HELP)
     ] = None

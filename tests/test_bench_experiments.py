@@ -98,7 +98,36 @@ def test_every_command_parses_with_its_scripts_args(experiment, tmp_path):
         if job.noise is not None:
             assert args.noise == job.noise
         for attr, value in GRIDS[experiment][job.method][2].items():
+            if attr == "learning_starts":  # a run shorter than it learns at its last step
+                value = min(value, 1000)
             assert getattr(args, attr) == value, (job.name, attr)
+
+
+@pytest.mark.parametrize(
+    "experiment, method, steps, starts",
+    [
+        ("sparse-cartpole", "sac", 300, 300),  # the script's default 1,000 is capped
+        ("sparse-cartpole", "deeps", 5000, 1000),  # shorter than the run: kept
+        ("mujoco-distractors", "dbc-halfcheetah", 4000, 4000),  # the method's 5,000 is capped
+        ("mujoco-distractors", "sac-halfcheetah", 6000, 5000),
+    ],
+)
+def test_a_smaller_sweep_learns_no_later_than_its_last_step(
+    experiment, method, steps, starts, tmp_path
+):
+    """The scripts refuse --learning-starts above --total-timesteps: a shorter --total-timesteps
+    override caps it, and leaves it alone otherwise."""
+    (job,) = build_grid(
+        experiment,
+        1,
+        root=str(tmp_path),
+        total_timesteps=steps,
+        methods=(method,),
+        noise_levels=(1.0,),
+    )
+    module = importlib.import_module(Path(job.command[1]).stem)
+    args = tyro.cli(module.Args, args=list(job.command[2:]))
+    assert (args.total_timesteps, args.learning_starts) == (steps, starts)
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,7 @@ Modules, each depending only on those listed before it:
   experiments   methods, noise grids, shared points, the paper's reported values, the grid's Jobs
   runs          run folders, summary.json (finished or not), locks, loading runs, git commit
   stats         rliable wrappers: IQM and mean, probability of improvement, performance profile
+  scores        a run's three scores: final evaluation, mean of the last 5, area under the curve
   claims        the paper's claims and their verdicts
   tables        the report's Markdown tables
   plots         the report's figures

@@ -1,6 +1,8 @@
 """The paper's claims (SPEC 10) and their verdicts: how each claim's effect is measured from
-the cells' mean final returns, its 95% interval from the stratified bootstrap, and on which side
-of which value the paper puts it (holds / does not hold / inconclusive)."""
+the cells' mean scores (final evaluation, mean of the last 5, area under the curve), its 95%
+interval from the stratified bootstrap, and on which side of which value the paper puts it
+(holds / does not hold / not reproduced: saturated / consistent with the paper's value /
+inconclusive)."""
 
 from __future__ import annotations
 
@@ -11,14 +13,23 @@ from typing import Literal, Optional
 import numpy as np
 
 from bench.experiments import METHODS
-from bench.runs import final_scores
+from bench.scores import SCORES, cell_scores
 from bench.stats import CARTPOLE_MAX_RETURN, stratified_bootstrap
 
 OPTIMAL_RETURN = 190.0  # "optimal" cart-pole: 95% of the maximum 200, the learning check's bar
-# Fewer runs in a cell than the paper's smallest protocol (5, crossing) and the verdict is
-# inconclusive: a percentile-bootstrap interval lies within the range of the runs, and the range
-# of n runs covers their median with probability 1 - 2 * 0.5**n only (50% at 2, 75% at 3).
+# Fewer runs in a cell and the verdict is inconclusive. A directional claim is one-sided; the
+# strongest evidence n runs can give for a side is that all of them lie on it, and a sign test
+# puts the chance of that under no effect at 0.5**n: 3.1% for 5 runs (confidence 96.9% >= 95%),
+# 6.25% for 4 (93.75% < 95%). Between two cells of 5 runs each, an exact permutation test's
+# smallest one-sided p-value is 1 / C(10, 5) = 1/252 (0.4%). 5 is also the paper's smallest
+# protocol (crossing).
 MIN_RUNS_FOR_VERDICT = 5
+# An equivalence margin for a claimed value, in normalized return (cart-pole: over its maximum
+# 200; crossing's returns are already in [0, 1]): "consistent with the paper's value" when two
+# one-sided tests at 5% (TOST) both reject a difference of the margin or more, that is when the
+# 90% interval of the effect lies within value +- margin.
+EQUIVALENCE_MARGIN = 0.1
+TOST_CONFIDENCE = 0.90
 
 
 @dataclass(frozen=True)
@@ -117,12 +128,14 @@ CLAIMS: dict[str, list[Claim]] = {
 # fmt: on
 
 
-def claim_settings(claim: Claim, runs: list[dict]) -> list[Optional[float]]:
+def claim_settings(claim: Claim, runs: list[dict], score: str = "final") -> list[Optional[float]]:
     """The noise levels (crossing: [None]) the claim's effect is measured at: those of its
-    `settings` where every one of its methods has runs."""
+    `settings` where every one of its methods has runs with the score."""
     noises = {r["noise"] for r in runs}
     common = sorted(
-        n for n in noises if all(len(final_scores(runs, m, claim.metric, n)) for m in claim.methods)
+        n
+        for n in noises
+        if all(len(cell_scores(runs, m, claim.metric, n, score)) for m in claim.methods)
     )
     if claim.settings == "zero":
         return [n for n in common if n == 0.0]
@@ -134,14 +147,27 @@ def claim_settings(claim: Claim, runs: list[dict]) -> list[Optional[float]]:
 
 
 def judge(claimed: tuple[str, float], low: float, high: float) -> str:
-    """holds: the interval lies on the claimed side (contains the claimed value); does not hold:
-    it lies on the other side (excludes the value); inconclusive: it straddles the boundary."""
+    """A directional claim: holds when the interval lies on the claimed side, does not hold
+    when it lies on the other side, inconclusive when it straddles the boundary. A claimed
+    value ("="): "does not hold" when the interval excludes it, else "inconclusive" (only an
+    equivalence test, `equivalent`, makes it consistent)."""
     side, value = claimed
     if side == "=":
-        return "holds" if low <= value <= high else "does not hold"
+        return "inconclusive" if low <= value <= high else "does not hold"
     on_claimed_side = {">": np.greater, ">=": np.greater_equal, "<": np.less}[side]
     ends_inside = [bool(on_claimed_side(end, value)) for end in (low, high)]
     return "holds" if all(ends_inside) else "inconclusive" if any(ends_inside) else "does not hold"
+
+
+def equivalence_margin(metric: str) -> float:
+    """EQUIVALENCE_MARGIN in the metric's own units (cart-pole returns: times 200)."""
+    return EQUIVALENCE_MARGIN * (1.0 if metric != "final_eval_return" else CARTPOLE_MAX_RETURN)
+
+
+def equivalent(value: float, margin: float, low90: float, high90: float) -> bool:
+    """TOST at 5%: the effect differs from `value` by less than `margin` when its 90% interval
+    lies within value +- margin."""
+    return value - margin < low90 and high90 < value + margin
 
 
 # The effects that compare a subject with baselines (EFFECTS): at most 0 when every baseline is at
@@ -150,10 +176,10 @@ IMPROVEMENT_EFFECTS = ("difference", "relative %", "lead")
 
 
 def baselines_at_the_ceiling(claim: Claim, baselines: list[np.ndarray]) -> bool:
-    """A claim that the subject's cart-pole return lies above its baselines' cannot hold when
-    every baseline run is at the maximum return: the effect is at most 0 whatever the subject's
-    runs. Decisive with MIN_RUNS_FOR_VERDICT runs in each baseline cell, however few the
-    subject has."""
+    """A claim that the subject's cart-pole return lies above its baselines' cannot be
+    reproduced when every baseline run is at the maximum return: the effect is at most 0 whatever
+    the subject's runs. Decisive with MIN_RUNS_FOR_VERDICT runs in each baseline cell, however
+    few the subject has."""
     return (
         claim.claimed == (">", 0.0)
         and claim.effect in IMPROVEMENT_EFFECTS
@@ -163,12 +189,30 @@ def baselines_at_the_ceiling(claim: Claim, baselines: list[np.ndarray]) -> bool:
     )
 
 
-def measure_claim(claim: Claim, runs: list[dict]) -> dict:
-    """The claim's effect, its 95% interval, the runs of each cell, and the verdict."""
-    settings = claim_settings(claim, runs)
+# Effects that are a return's level, judged against a level (190, 0.403): the area under the
+# curve measures how soon a run gets there too, so it is shown but not judged against them.
+LEVEL_EFFECTS = ("mean", "highest")
+NOT_A_LEVEL = "not applicable (a claim on the return's level; the area also counts learning time)"
+
+
+def saturated_verdict(claim: Claim, runs_at_max: int) -> str:
+    """The verdict where the benchmark's ceiling rules the claimed gain out, and what it does
+    and does not refute."""
+    refuted = f"the paper's {claim.paper}" if claim.paper else "the claimed gain"
+    return (
+        f"not reproduced: saturated (all {runs_at_max} baseline runs at the maximum, "
+        f"{CARTPOLE_MAX_RETURN:g}, so no gain over them is possible: this refutes {refuted} on "
+        "this benchmark, not the direction of the claim)"
+    )
+
+
+def measure_claim(claim: Claim, runs: list[dict], score: str = "final") -> dict:
+    """The claim's effect on the score (bench.scores), its 95% interval, the runs of each cell,
+    and the verdict."""
+    settings = claim_settings(claim, runs, score)
     if not settings:
         return {"settings": [], "counts": {}, "verdict": "inconclusive (no runs)"}
-    cells = [final_scores(runs, m, claim.metric, n) for m in claim.methods for n in settings]
+    cells = [cell_scores(runs, m, claim.metric, n, score) for m in claim.methods for n in settings]
 
     def statistic(*matrices):
         means = np.array([m.mean() for m in matrices]).reshape(len(claim.methods), len(settings))
@@ -181,16 +225,27 @@ def measure_claim(claim: Claim, runs: list[dict]) -> dict:
     }
     fewest = min(len(c) for c in cells)
     verdict = judge(claim.claimed, low, high)
-    baselines = cells[len(settings) :]
-    if baselines_at_the_ceiling(claim, baselines):
-        runs_at_max = sum(len(c) for c in baselines)
-        verdict = (
-            f"does not hold (all {runs_at_max} baseline runs at the maximum, "
-            f"{CARTPOLE_MAX_RETURN:g}: no return lies above it)"
+    if claim.claimed[0] == "=":
+        value, margin = claim.claimed[1], equivalence_margin(claim.metric)
+        _, low90, high90 = (
+            float(v[0]) for v in stratified_bootstrap(cells, statistic, confidence=TOST_CONFIDENCE)
         )
+        if equivalent(value, margin, low90, high90):
+            verdict = "consistent with the paper's value"
+        verdict += (
+            f" (90% interval [{low90:.3g}, {high90:.3g}] "
+            f"{'within' if equivalent(value, margin, low90, high90) else 'not within'} "
+            f"{value:g} ± {margin:g})"
+        )
+    baselines = cells[len(settings) :]
+    if score == "AUC" and claim.effect in LEVEL_EFFECTS:
+        verdict = NOT_A_LEVEL
+    elif baselines_at_the_ceiling(claim, baselines):
+        verdict = saturated_verdict(claim, sum(len(c) for c in baselines))
     elif fewest < MIN_RUNS_FOR_VERDICT:  # what the interval alone says, for the record
         verdict = (
-            f"inconclusive ({fewest} run{'s' * (fewest > 1)} in a cell; the interval: {verdict})"
+            f"inconclusive ({fewest} run{'s' * (fewest > 1)} in a cell; the interval alone: "
+            f"{verdict})"
         )
     return {
         "settings": settings,
@@ -200,34 +255,57 @@ def measure_claim(claim: Claim, runs: list[dict]) -> dict:
     }
 
 
+def verdict_kind(verdict: str) -> str:
+    """The verdict without its parenthesis: what the scores are compared on."""
+    return verdict.split(" (")[0]
+
+
 def format_verdicts(experiment: str, runs: list[dict]) -> str:
-    """One row per paper claim: the effect measured, its 95% interval, and the verdict."""
-    lines = [
-        "| paper's claim | effect measured | sigma | runs per cell | effect | 95% CI | claimed "
-        "| paper | verdict |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    """A row per paper claim and score (SCORES): the effect measured, its 95% interval and the
+    verdict, and whether the three scores' verdicts agree."""
     if not CLAIMS.get(experiment):  # the project's own experiments
         return "No claim of the paper concerns this experiment."
+    lines = [
+        "| paper's claim | effect measured | sigma | runs per cell | claimed | paper | score "
+        "| effect | 95% CI | verdict | the three scores |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    digits = 3 if experiment == "crossing" else 1
     for claim in CLAIMS[experiment]:
-        result = measure_claim(claim, runs)
-        digits = 3 if experiment == "crossing" else 1
+        results = {score: measure_claim(claim, runs, score) for score in SCORES}
+        kinds = {verdict_kind(r["verdict"]) for r in results.values()} - {"not applicable"}
+        agree = "agree" if len(kinds) == 1 else "disagree"
         unit = "%" if claim.effect == "relative %" else ""
-        effect, interval = "–", "–"
-        if "effect" in result:
-            point, low, high = result["effect"]
-            effect = f"{point:.{digits}f}{unit}"
-            interval = f"[{low:.{digits}f}, {high:.{digits}f}]{unit}"
-        sigma = (
-            "–" if result["settings"] in ([], [None]) else ", ".join(map(str, result["settings"]))
-        )
-        counts = ", ".join(
-            f"{METHODS[experiment][m][0]} {'/'.join(map(str, c))}"
-            for m, c in result["counts"].items()
-        )
         side, value = claim.claimed
-        lines.append(
-            f"| {claim.text} | {claim.measured} | {sigma} | {counts or '–'} | {effect} | {interval} "
-            f"| {side} {value:g}{unit} | {claim.paper or '–'} | {result['verdict']} |"
-        )
+        first_row: list[str] = []
+        for i, (score, result) in enumerate(results.items()):
+            effect, interval = "–", "–"
+            if "effect" in result:
+                point, low, high = result["effect"]
+                effect = f"{point:.{digits}f}{unit}"
+                interval = f"[{low:.{digits}f}, {high:.{digits}f}]{unit}"
+            sigma = (
+                "–"
+                if result["settings"] in ([], [None])
+                else ", ".join(map(str, result["settings"]))
+            )
+            counts = ", ".join(
+                f"{METHODS[experiment][m][0]} {'/'.join(map(str, c))}"
+                for m, c in result["counts"].items()
+            )
+            fixed = [claim.text, claim.measured, sigma, counts or "–"]
+            fixed += [f"{side} {value:g}{unit}", claim.paper or "–"]
+            if i:  # the claim's columns once, on its first score's row; sigma and runs again
+                # where this score's differ (runs without the curve)
+                shown = [c if c != f else "" for c, f in zip(fixed[2:4], first_row[2:4])]
+                fixed = ["", "", *shown, "", ""]
+            else:
+                first_row = fixed
+            lines.append(
+                "| "
+                + " | ".join(
+                    [*fixed, score, effect, interval, result["verdict"], "" if i else agree]
+                )
+                + " |"
+            )
     return "\n".join(lines)

@@ -8,10 +8,17 @@ from pathlib import Path
 from typing import Optional
 
 from bench import stats
-from bench.claims import CLAIMS, MIN_RUNS_FOR_VERDICT, OPTIMAL_RETURN, format_verdicts
+from bench.claims import (
+    CLAIMS,
+    EQUIVALENCE_MARGIN,
+    MIN_RUNS_FOR_VERDICT,
+    OPTIMAL_RETURN,
+    format_verdicts,
+)
 from bench.experiments import FRONTIER_EXPERIMENTS, METHODS, PAPER_RESULTS, SHARED_POINTS
-from bench.plots import plot_curves, plot_frontier, plot_profile, profile_settings
+from bench.plots import plot_curves, plot_frontier, plot_profile, profile_panels, style_caption
 from bench.runs import known_code, load_runs
+from bench.scores import SCORE_NAMES
 from bench.tables import (
     format_code_versions,
     format_improvement,
@@ -19,76 +26,105 @@ from bench.tables import (
     format_runs,
     format_statistics,
     format_table,
+    pooled_settings,
 )
 
 
 def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) -> list[str]:
     """The report's rliable statistics, probability of improvement, performance profile and
     verdicts per paper claim, with the text that says how they are computed."""
+    crossing = experiment == "crossing"
     scale = (
         "crossing returns as they are, already in [0, 1]"
-        if experiment == "crossing"
+        if crossing
         else f"cart-pole returns divided by their maximum, {stats.CARTPOLE_MAX_RETURN:g}"
     )
     bootstrap = (
         f"95% stratified-bootstrap intervals (rliable, percentile method, {stats.BOOTSTRAP_REPS} "
         f"resamples of the runs within each cell, seed {stats.BOOTSTRAP_SEED})"
     )
-    _, profile_levels = profile_settings(experiment, runs)
-    profile_over = (
-        "the Test column"
-        if experiment == "crossing"
-        else "noise levels "
-        + "; ".join(
-            f"{METHODS[experiment][m][0]} {', '.join(map(str, levels))}"
-            for m, levels in profile_levels.items()
+    common = pooled_settings(experiment, runs)
+    pooled_text = (
+        ""
+        if crossing
+        else f"The over-common-sigma column aggregates sigma = {', '.join(map(str, common))}, "
+        "the noise levels where every row has runs (IQM of those runs together, mean of the "
+        "levels' means). "
+        if len(common) > 1
+        else "No column aggregates over noise levels: the rows have "
+        + (
+            f"only sigma = {common[0]} in common, whose column it would repeat. "
+            if common
+            else "no noise level in common. "
         )
     )
+    _, panels = profile_panels(experiment, runs)
+    profile_over = (
+        "on the Test column"
+        if crossing
+        else "over every noise level, each weighted equally (every method has runs at each)"
+        if len(panels) == 1
+        else "in one panel per noise level, each with the methods that have runs there (the "
+        "methods cover different noise levels)"
+    )
+    methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
     return [
         "## Statistics",
-        f"Interquartile mean and mean of the final scores, normalized to [0, 1] ({scale}), "
-        f"with {bootstrap}. "
-        + (
-            "The all-sigma column pools a method's noise levels as tasks (IQM of all its runs, "
-            "mean of the levels' means). "
-            if experiment != "crossing"
-            else ""
-        )
+        f"Interquartile mean (IQM) and mean of the final scores, normalized to [0, 1] ({scale}), "
+        f"with {bootstrap}. An IQM of fewer than {stats.MIN_RUNS_FOR_IQM} runs is marked "
+        f"(mean): rliable's IQM trims a quarter of the runs from each side, rounded down, so "
+        f"below {stats.MIN_RUNS_FOR_IQM} runs it trims none and is the mean. "
+        + pooled_text
         + "The runs column: the number of runs (seeds) of each column's cell.",
         format_statistics(experiment, runs),
-        "Probability of improvement of DeePS over each other method: the chance that a DeePS "
-        "run scores higher than a run of X on the same task"
-        + (
-            " (X with 32 noise dimensions against DeePS with 32)"
-            if "deeps-32d" in METHODS[experiment]
-            else ""
-        )
-        + ", ties counting half, averaged over "
+        "Probability of improvement of DeePS over each other method with the same initial "
+        "temperature alpha_0 and the same number of noise dimensions (the DeePS arm column): "
+        "the chance that a run of that DeePS arm scores higher than a run of X on the same task, "
+        "ties counting half, averaged over "
         + (
             "the tasks (each score column on its own)"
-            if experiment == "crossing"
+            if crossing
             else "the noise levels where both have runs"
         )
-        + f", with {bootstrap}.",
+        + f", with {bootstrap}. A note marks an interval that is a single point and says why.",
         format_improvement(experiment, runs),
         f"Performance profile ({out_profile.name}): the fraction of each method's runs whose "
-        f"normalized final score exceeds tau, with its 95% band, over {profile_over}.",
+        f"normalized final score exceeds tau, {profile_over}; the shaded band is its 95% "
+        f"stratified-bootstrap interval. {style_caption(experiment, methods)}",
         f"![performance profile]({out_profile.name})",
         "## The paper's claims",
-        "The effect of each claim is computed from the cells' mean final returns (not normalized),"
-        f" its interval from the same bootstrap. Verdict: holds when the 95% interval lies "
-        "entirely on the claimed side (a claimed value: the interval contains it); does not hold "
-        "when it lies entirely on the other side (excludes the value); inconclusive when it "
-        f"straddles the boundary, when a cell has fewer than {MIN_RUNS_FOR_VERDICT} runs (the "
-        "interval lies within the range of the runs, and the range of n runs covers their "
-        "median with probability 1 - 2 * 0.5^n only: 50% for 2 runs, 75% for 3), or when a "
-        "method has no runs at the claim's settings. Only noise levels where all the claim's "
+        *([claims_text(experiment)] if CLAIMS.get(experiment) else []),
+        format_verdicts(experiment, runs),
+    ]
+
+
+def claims_text(experiment: str) -> str:
+    """How the verdicts are computed, in words."""
+    margin = EQUIVALENCE_MARGIN * (1.0 if experiment == "crossing" else stats.CARTPOLE_MAX_RETURN)
+    return (
+        "Each claim is measured on three scores of each run: "
+        + ", ".join(f"{score} ({what})" for score, what in SCORE_NAMES.items())
+        + ". The effect is computed from the cells' mean scores (not normalized), its 95% "
+        "interval from the same bootstrap. Verdicts: *holds* when the interval lies entirely on "
+        "the claimed side; *does not hold* when it lies entirely on the other side (a claimed "
+        "value: when it excludes the value); *consistent with the paper's value* (a claimed "
+        f"value) when an equivalence test says so: two one-sided tests at 5% (TOST) with a "
+        f"margin of ±{EQUIVALENCE_MARGIN:g} normalized return (±{margin:g} here), that is the 90% "
+        "interval lies within the value ± the margin; *inconclusive* otherwise, when a cell has "
+        f"fewer than {MIN_RUNS_FOR_VERDICT} runs, or when a method has no runs at the claim's "
+        f"settings. Why {MIN_RUNS_FOR_VERDICT} runs: a directional claim is one-sided, and the "
+        "strongest evidence n runs give for a side is that all of them lie on it, which a sign "
+        "test puts at p = 0.5^n under no effect: 3.1% for 5 runs (96.9% confidence), 6.25% for "
+        "4 (93.75%, short of 95%); between two cells of 5 runs the smallest one-sided p-value "
+        "of an exact permutation test is 1/252 (0.4%). Only noise levels where all the claim's "
         "methods have runs count."
         + (
-            " A claim that a method's return lies above its baselines' does not hold, however "
-            "few runs the method has, when each baseline cell has at least "
-            f"{MIN_RUNS_FOR_VERDICT} runs and every one of them is at the maximum return, "
-            f"{stats.CARTPOLE_MAX_RETURN:g}."
+            " *Not reproduced: saturated*: a claim that a method's return lies above its "
+            f"baselines', where each baseline cell has at least {MIN_RUNS_FOR_VERDICT} runs and "
+            f"every one of them is at the maximum return, {stats.CARTPOLE_MAX_RETURN:g}: the "
+            "benchmark's ceiling makes any gain impossible, however few runs the method has. "
+            "This refutes the paper's magnitude on this benchmark, not the direction of the "
+            "claim."
             if experiment != "crossing" and CLAIMS.get(experiment)
             else ""
         )
@@ -96,9 +132,25 @@ def statistics_sections(experiment: str, runs: list[dict], out_profile: Path) ->
             f" Optimal: a mean return of at least {OPTIMAL_RETURN:g}."
             if experiment == "sparse-cartpole"
             else ""
-        ),
-        format_verdicts(experiment, runs),
-    ]
+        )
+        + " The last column says whether the three scores' verdicts agree."
+    )
+
+
+def curves_caption(experiment: str, runs: list[dict]) -> str:
+    """What the curves' figure shows, in words."""
+    methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
+    shown = (
+        "the mean over seeds of each score column's curve, one panel each (Train: the return of "
+        "the last 100 training episodes; Test; Unseen 32; Unseen 32 greedy), the dotted line at "
+        "step 1,000,000 DeePS's switch"
+        if experiment == "crossing"
+        else "the mean over seeds of the evaluation return, one panel per noise level"
+    )
+    return (
+        f"The curves: {shown}; the shaded band is the 95% Student-t confidence interval of that "
+        f"mean (none for a single run). {style_caption(experiment, methods)}"
+    )
 
 
 def write_report(
@@ -183,9 +235,19 @@ def write_report(
             left_out,
             diverged_note,
             f"![curves]({out_png.name})",
+            curves_caption(experiment, runs),
         ]
         + (
-            [f"![frontier]({experiment}-frontier.png)"]
+            [
+                f"![frontier]({experiment}-frontier.png)",
+                "The final evaluation return against sigma (log scale): per method the mean over "
+                "seeds (thick line), the mean of each run's best evaluation (thin line), and "
+                "each seed's final return (dots); squares are the runs with 32 noise dimensions. "
+                + style_caption(
+                    experiment,
+                    [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)],
+                ),
+            ]
             if experiment in FRONTIER_EXPERIMENTS
             else []
         )

@@ -14,6 +14,9 @@ import numpy as np
 BOOTSTRAP_REPS = 2000  # enough for stable 95% percentile intervals, and a report in seconds
 BOOTSTRAP_SEED = 0
 CARTPOLE_MAX_RETURN = 200.0
+# rliable's IQM (scipy's trim_mean at 25%) trims floor(n / 4) runs from each side: with fewer
+# than 4 runs it trims none and is the plain mean; from 4 on it drops the best and the worst.
+MIN_RUNS_FOR_IQM = 4
 
 
 def normalized(experiment: str, scores: np.ndarray) -> np.ndarray:
@@ -26,9 +29,12 @@ def stratified_bootstrap(
     statistic: Callable[..., np.ndarray],
     reps: Optional[int] = None,
     seed: int = BOOTSTRAP_SEED,
+    confidence: float = 0.95,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """statistic(*cells) (a 1-D array) and its 95% percentile interval, from rliable's bootstrap
-    that resamples each cell's runs independently (cells may hold different numbers of runs).
+    """statistic(*cells) (a 1-D array) and its percentile interval (95% unless `confidence`
+    says otherwise; the same seed draws the same resamples whatever the confidence), from
+    rliable's bootstrap that resamples each cell's runs independently (cells may hold different
+    numbers of runs).
 
     Returns (point, low, high); the statistic gets each cell as a (runs, 1) matrix, rliable's
     (runs x tasks) layout. reps=None: BOOTSTRAP_REPS, read at each call (a test may lower it)."""
@@ -41,26 +47,36 @@ def stratified_bootstrap(
     np.random.seed(seed)
     try:
         points, intervals = library.get_interval_estimates(
-            {"cells": matrices}, statistic, reps=reps or BOOTSTRAP_REPS
+            {"cells": matrices},
+            statistic,
+            reps=reps or BOOTSTRAP_REPS,
+            confidence_interval_size=confidence,
         )
     finally:
         np.random.set_state(saved_state)
     return points["cells"], intervals["cells"][0], intervals["cells"][1]
 
 
-def iqm_and_mean(cells: list[np.ndarray], **bootstrap) -> tuple[np.ndarray, np.ndarray]:
-    """IQM and mean of each cell and of all cells together, with 95% intervals.
+def iqm_and_mean(
+    cells: list[np.ndarray], pooled: Optional[list[int]] = None, **bootstrap
+) -> tuple[np.ndarray, np.ndarray]:
+    """IQM and mean of each cell and of the cells `pooled` (indices; None: all) together, with
+    95% intervals.
 
     Returns two (3, cells + 1) arrays, rows point / low / high: the IQMs and the means, the
-    last column over all cells (the IQM of the pooled runs, rliable's mean of the cells' means).
+    last column over the pooled cells (the IQM of their runs together, rliable's mean of the
+    cells' means). Every cell is resampled whichever are pooled, so a cell's interval does not
+    depend on the pooling.
     """
     from rliable import metrics
+
+    chosen = list(range(len(cells))) if pooled is None else list(pooled)
 
     def statistic(*matrices):
         iqms = [metrics.aggregate_iqm(m) for m in matrices]
         means = [metrics.aggregate_mean(m) for m in matrices]
-        pooled_iqm = metrics.aggregate_iqm(np.concatenate(matrices))
-        return np.array([*iqms, pooled_iqm, *means, np.mean(means)])
+        pooled_iqm = metrics.aggregate_iqm(np.concatenate([matrices[i] for i in chosen]))
+        return np.array([*iqms, pooled_iqm, *means, np.mean([means[i] for i in chosen])])
 
     estimates = np.stack(stratified_bootstrap(cells, statistic, **bootstrap))
     return estimates[:, : len(cells) + 1], estimates[:, len(cells) + 1 :]

@@ -12,7 +12,7 @@ import numpy as np
 from bench.claims import OPTIMAL_RETURN
 from bench.experiments import METHODS
 from bench.runs import final_scores
-from bench.stats import iqm_and_mean, normalized, probability_of_improvement
+from bench.stats import MIN_RUNS_FOR_IQM, iqm_and_mean, normalized, probability_of_improvement
 
 
 def metric_columns(experiment: str) -> list[tuple[str, str, str]]:
@@ -81,12 +81,29 @@ def format_interval(point: float, low: float, high: float, digits: int = 3) -> s
     return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
+def pooled_settings(experiment: str, runs: list[dict]) -> list[float]:
+    """The noise levels the over-sigma column aggregates: those where every method with runs
+    has some (crossing: none, its columns are not tasks to pool)."""
+    if experiment == "crossing":
+        return []
+    columns = table_columns(experiment, runs)
+    covered = [
+        {n for _, metric, n in columns if len(final_scores(runs, m, metric, n))}
+        for m in METHODS[experiment]
+    ]
+    covered = [c for c in covered if c]
+    return sorted(set.intersection(*covered)) if covered else []
+
+
 def format_statistics(experiment: str, runs: list[dict]) -> str:
     """IQM and mean of the normalized final scores with 95% intervals, per method and column
-    (and over all noise levels), and the number of runs of each column."""
+    (and over the noise levels every row has, pooled_settings, where they are more than one),
+    and the number of runs of each column. An IQM of fewer than MIN_RUNS_FOR_IQM runs is the
+    mean, and marked so."""
     columns = table_columns(experiment, runs)
-    pooled = experiment != "crossing"  # noise levels are tasks to pool; train and test are not
-    labels = [label for label, _, _ in columns] + (["all sigma"] if pooled else [])
+    common = pooled_settings(experiment, runs)
+    pooled = len(common) > 1  # over one level the column would repeat that level's
+    labels = [label for label, _, _ in columns] + (["over common sigma"] if pooled else [])
     header = [
         "| method | " + " | ".join(labels) + " | runs |",
         "|---|" + "---|" * (len(labels) + 1),
@@ -99,14 +116,20 @@ def format_statistics(experiment: str, runs: list[dict]) -> str:
         filled = [c for c, s in enumerate(scores) if len(s)]
         if not filled:
             continue
-        iqms, means = iqm_and_mean([scores[c] for c in filled])
+        in_common = [j for j, c in enumerate(filled) if columns[c][2] in common]
+        iqms, means = iqm_and_mean([scores[c] for c in filled], pooled=in_common or None)
         counts = "/".join(str(len(s)) for s in scores)
+        pooled_runs = sum(len(scores[filled[j]]) for j in in_common)
         for name, estimates in (("IQM", iqms), ("Mean", means)):
             cells = ["–"] * len(labels)
             for j, c in enumerate(filled):
                 cells[c] = format_interval(*estimates[:, j])
+                if name == "IQM" and len(scores[c]) < MIN_RUNS_FOR_IQM:
+                    cells[c] += " (mean)"
             if pooled:
                 cells[-1] = format_interval(*estimates[:, -1])
+                if name == "IQM" and pooled_runs < MIN_RUNS_FOR_IQM:
+                    cells[-1] += " (mean)"
             tables[name].append(
                 f"| {METHODS[experiment][m][0]} | " + " | ".join(cells) + f" | {counts} |"
             )
@@ -124,26 +147,56 @@ def improvement_scores(experiment: str) -> list[tuple[str, str, str]]:
     return [("Return", "final_eval_return", "")]
 
 
-def deeps_counterpart(experiment: str, method: str) -> str:
-    """The DeePS arm a method is compared with: the one on the same task, so a method with 32
-    noise dimensions meets DeePS with 32 (where the experiment has it), not DeePS with 8."""
-    if method.endswith("-32d") and "deeps-32d" in METHODS[experiment]:
-        return "deeps-32d"
-    return "deeps"
+# The variants a like-for-like comparison keeps apart: a method with one meets the DeePS arm
+# with the same (the same initial temperature alpha_0, the same number of noise dimensions).
+COMPARED_VARIANTS = ("-alpha1", "-32d")
+
+
+def deeps_counterpart(experiment: str, method: str) -> Optional[str]:
+    """The DeePS arm a method is compared with: the one with the same alpha_0 and noise
+    dimensions (a `-alpha1` method meets `deeps-alpha1`, a `-32d` one `deeps-32d`, both
+    `deeps-alpha1-32d`); None where the experiment has no such arm, or the method is that arm."""
+    arm = "deeps" + "".join(v for v in COMPARED_VARIANTS if v in method)
+    return arm if arm in METHODS[experiment] and arm != method else None
+
+
+def why_degenerate(x_tasks: list[np.ndarray], y_tasks: list[np.ndarray], names: list) -> str:
+    """Why a probability of improvement's interval is a point: in every task (named by `names`)
+    each pair of runs compares the same way (DeePS above, tied, or X above), so no resample of
+    the runs changes it."""
+    how: dict[str, list[str]] = {}
+    for xs, ys, name in zip(x_tasks, y_tasks, names):
+        signs = {int(np.sign(x - y)) for x in xs for y in ys}
+        if len(signs) > 1:
+            return "a point interval although the pairs differ: the resamples all agreed"
+        word = {
+            1: "every DeePS run above every X run",
+            0: "every pair tied",
+            -1: "every X run above",
+        }
+        how.setdefault(word[signs.pop()], []).append(str(name))
+    said = "; ".join(
+        f"{what} at {'sigma ' if isinstance(names[0], float) else ''}{', '.join(at)}"
+        for what, at in how.items()
+    )
+    return f"point interval: {said}, so no resample can vary it"
 
 
 def format_improvement(experiment: str, runs: list[dict]) -> str:
-    """Probability of improvement of DeePS over each other method, with its 95% interval:
-    cart-pole over the noise levels where both have runs, crossing per score column."""
+    """Probability of improvement of DeePS over each other method with the same alpha_0 and
+    noise dimensions (deeps_counterpart), with its 95% interval: cart-pole over the noise levels
+    where both have runs, crossing per score column; a point interval says why."""
     lines = [
-        "| X | score | tasks | runs of DeePS / X | P(DeePS > X) | 95% CI |",
-        "|---|---|---|---|---|---|",
+        "| X | DeePS arm | score | tasks | runs of DeePS / X | P(DeePS > X) | 95% CI | note |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     noises = sorted({r["noise"] for r in runs}, key=lambda n: -1.0 if n is None else n)
     for m in METHODS[experiment]:
         deeps_arm = deeps_counterpart(experiment, m)
-        if m == deeps_arm:
-            continue
+        if deeps_arm is None or m in {
+            deeps_counterpart(experiment, o) for o in METHODS[experiment]
+        }:
+            continue  # no like-for-like DeePS arm, or m is one
         for label, metric, layouts in improvement_scores(experiment):
             deeps = {n: final_scores(runs, deeps_arm, metric, n) for n in noises}
             other = {n: final_scores(runs, m, metric, n) for n in noises}
@@ -154,9 +207,11 @@ def format_improvement(experiment: str, runs: list[dict]) -> str:
             point, low, high = probability_of_improvement(x_tasks, y_tasks)
             task_names = layouts if tasks == [None] else "sigma " + ", ".join(map(str, tasks))
             runs_xy = f"{sum(map(len, x_tasks))} / {sum(map(len, y_tasks))}"
+            names = [layouts] if tasks == [None] else tasks
+            note = why_degenerate(x_tasks, y_tasks, names) if low == high else ""
             lines.append(
-                f"| {METHODS[experiment][m][0]} | {label} | {task_names} | {runs_xy} | "
-                f"{point:.2f} | [{low:.2f}, {high:.2f}] |"
+                f"| {METHODS[experiment][m][0]} | {METHODS[experiment][deeps_arm][0]} | {label} | "
+                f"{task_names} | {runs_xy} | {point:.2f} | [{low:.2f}, {high:.2f}] | {note} |"
             )
     return (
         "\n".join(lines) if len(lines) > 2 else "No setting has runs of DeePS and another method."

@@ -13,6 +13,7 @@ ORDER = [
     "experiments",
     "runs",
     "stats",
+    "scores",
     "claims",
     "tables",
     "plots",

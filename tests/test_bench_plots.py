@@ -26,8 +26,9 @@ def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):
     assert sorted(colors) == ["DBC", "DeePS", "SAC"]
     assert all(len(c) == 1 for c in colors.values())  # one color per method in every panel
     assert len(set().union(*colors.values())) == 3  # and different methods differ
-    legend = fig.axes[0].get_legend()
+    (legend,) = fig.legends  # one legend for the whole figure, none in a panel
     assert [t.get_text() for t in legend.get_texts()] == ["SAC", "DBC", "DeePS"]
+    assert all(ax.get_legend() is None for ax in fig.axes)
     assert (tmp_path / "curves.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -40,3 +41,47 @@ def test_cell_curves_hold_a_diverged_runs_last_value_on():
     np.testing.assert_array_equal(values, [[2, 3, 4], [0, 0, 0], [9, 9, 9]])
     steps, values = plots.cell_curves([diverged])
     np.testing.assert_array_equal(values, [[7, 9]])
+
+
+def test_one_colour_per_family_and_one_line_style_per_variant(monkeypatch, tmp_path):
+    """SAC and DeePS at alpha_0 = 0.01 and 1 and with 32 dimensions: a family keeps its colour
+    over its variants, a variant its style over the families, and DeePS is drawn on top."""
+    pytest.importorskip("matplotlib")
+    methods = ["sac-alpha1", "deeps-alpha1", "deeps", "sac-alpha1-32d", "deeps-alpha1-32d"]
+    runs = [{"method": m, "noise": 1.0, "seed": 1, "summary": {}} for m in methods]
+    monkeypatch.setattr(
+        plots, "run_curve", lambda run, tag: (np.array([1, 2]), np.array([200.0, 200.0]))
+    )
+    fig = plots.plot_curves("noise-frontier", runs, tmp_path / "curves.png")
+    lines = {line.get_label(): line for line in fig.axes[0].get_lines()}
+    sac, deeps = lines["SAC, α₀ = 1"], lines["DeePS, α₀ = 1"]
+    assert sac.get_color() == lines["SAC, α₀ = 1, 32 dims"].get_color() != deeps.get_color()
+    assert deeps.get_color() == lines["DeePS"].get_color()
+    assert sac.get_linestyle() == deeps.get_linestyle() != lines["DeePS"].get_linestyle()
+    assert lines["SAC, α₀ = 1, 32 dims"].get_linestyle() == (
+        lines["DeePS, α₀ = 1, 32 dims"].get_linestyle()
+    )
+    assert len({line.get_linestyle() for line in lines.values()}) == 3  # three variants
+    # the five curves lie on one another: DeePS's above SAC's, each narrower than those below
+    assert min(lines[m].get_zorder() for m in lines if m.startswith("DeePS")) > max(
+        lines[m].get_zorder() for m in lines if m.startswith("SAC")
+    )
+    by_order = sorted(lines.values(), key=lambda line: line.get_zorder())
+    widths = [line.get_linewidth() for line in by_order]
+    assert widths == sorted(widths, reverse=True) and widths[0] > widths[-1]
+    caption = plots.style_caption("noise-frontier", methods)
+    assert caption.startswith("Colour: the method family (SAC blue, DeePS green); line style:")
+    assert "dashed: α₀ = 1" in caption and "dash-dotted: α₀ = 1, 32 dims" in caption
+
+
+def test_a_profile_per_setting_where_the_methods_cover_different_settings():
+    def runs_at(method, noises):
+        return [
+            {"method": method, "noise": n, "summary": {"metrics": {"final_eval_return": 1.0}}}
+            for n in noises
+        ]
+
+    same = runs_at("sac", [0.0, 1.0]) + runs_at("deeps", [0.0, 1.0])
+    assert plots.profile_panels("sparse-cartpole", same)[1] == [[0.0, 1.0]]  # one over both
+    different = same + runs_at("dbc", [1.0])
+    assert plots.profile_panels("sparse-cartpole", different)[1] == [[0.0], [1.0]]

@@ -23,6 +23,7 @@ from conftest import NOISE, SAC, TOTAL_STEPS, assert_plot_image, run_tiny
 import envs
 from bench import cli, report, runs, stats
 from bench.claims import CLAIMS
+from bench.scores import SCORES
 
 
 @pytest.fixture(scope="module")
@@ -87,15 +88,17 @@ def test_report_lists_code_versions(sweep):
 
 
 def test_report_iqm(sweep):
-    """The IQM row of SAC: normalized returns (over 200), two runs so nothing is trimmed, the
-    interval within the runs' range; a single noise level, so the pooled column agrees."""
+    """The IQM row of SAC: normalized returns (over 200), two runs so nothing is trimmed (marked
+    as the mean), the interval within the runs' range; a single noise level, so no column over
+    the noise levels."""
     text = sweep["md"].read_text()
     iqm_section = text[text.index("IQM:") : text.index("Mean:")]
-    assert table_row(iqm_section, "method") == ["method", f"sigma = {NOISE}", "all sigma", "runs"]
-    label, cell, pooled, runs = table_row(iqm_section, "SAC")
+    assert table_row(iqm_section, "method") == ["method", f"sigma = {NOISE}", "runs"]
+    label, cell, runs = table_row(iqm_section, "SAC")
     scores = np.array([s["metrics"]["final_eval_return"] for s in sweep["sac"]]) / 200
-    assert (label, runs, pooled) == ("SAC", "2", cell)
-    shown_point, interval = cell.split(" [")
+    assert (label, runs) == ("SAC", "2")
+    assert cell.endswith(" (mean)")
+    shown_point, interval = cell.removesuffix(" (mean)").split(" [")
     low, high = (float(x) for x in interval.rstrip("]").split(", "))
     assert shown_point == f"{scores.mean():.3f}"
     point = float(shown_point)
@@ -188,9 +191,10 @@ def test_crossing_report_has_the_unseen_columns_and_layout_table(tmp_path):
     )
     assert table_row(text, "PPO")[3:5] == ["–", "–"]
     # DeePS's test 0.3 and 0.1 against PPO's 0.2: one pair won, one lost; PPO has no unseen score
-    improvement = text[text.index("| X | score |") : text.index("Performance profile")]
-    assert table_row(improvement, "PPO")[:5] == [
+    improvement = text[text.index("| X | DeePS arm |") : text.index("Performance profile")]
+    assert table_row(improvement, "PPO")[:6] == [
         "PPO",
+        "DeePS",
         "Test",
         "the 3 test layouts",
         "2 / 1",
@@ -230,8 +234,9 @@ def test_report_leaves_out_runs_without_a_code_version(tmp_path):
     unversioned = crossing_summary(0.9, 0.75)
     del unversioned["code_version"]
     dirty = {**crossing_summary(0.7, 0.5), "code_version": "abc123-dirty"}
+    hashed = {**crossing_summary(0.6, 0.5), "code_version": "sha256:0123456789ab"}
     runs = (("ppo__seed1", crossing_summary(0.8, 0.25)), ("ppo__seed2", unversioned))
-    for name, summary in (*runs, ("ppo__seed3", dirty)):
+    for name, summary in (*runs, ("ppo__seed3", dirty), ("ppo__seed4", hashed)):
         (root / name).mkdir(parents=True)
         (root / name / "summary.json").write_text(json.dumps(summary))
     text = report.write_report(
@@ -239,8 +244,8 @@ def test_report_leaves_out_runs_without_a_code_version(tmp_path):
     ).read_text()
     assert "| PPO | **0.800 (0.000)** | **0.250 (0.000)** |" in text  # seed 1 alone
     assert (
-        "Left out: 2 runs whose summary.json records no clean code version (ppo__seed2, ppo__seed3)."
-        in text
+        "Left out: 3 runs whose summary.json records no clean code version "
+        "(ppo__seed2, ppo__seed3, ppo__seed4)." in text
     )
     (root / "ppo__seed1" / "summary.json").write_text(json.dumps(unversioned))
     text = report.write_report(
@@ -276,13 +281,14 @@ def test_report_has_the_statistics_and_a_verdict_per_claim(cartpole_report):
     assert "cart-pole returns divided by their maximum, 200" in text
     verdicts = text[text.index("## The paper's claims") :]
     rows = [line for line in verdicts.splitlines() if line.startswith("| ") and "---" not in line]
-    assert len(rows) == 1 + len(CLAIMS["sparse-cartpole"])
+    assert len(rows) == 1 + len(CLAIMS["sparse-cartpole"]) * len(SCORES)  # a row per score
     improvement = text[text.index("Probability of improvement") :]
     sac_row = [line for line in improvement.splitlines() if line.startswith("| SAC |")][0]
     cells = [c.strip() for c in sac_row.strip("|").split("|")]
     x_tasks = [np.array([v - s for s in range(1, 4)]) for v in returns["deeps"]]
     y_tasks = [np.array([v - s for s in range(1, 4)]) for v in returns["sac"]]
-    assert cells[4] == f"{hand_probability_of_improvement(x_tasks, y_tasks):.2f}"
+    assert cells[1] == "DeePS"
+    assert cells[5] == f"{hand_probability_of_improvement(x_tasks, y_tasks):.2f}"
 
 
 def test_report_writes_a_performance_profile_image(cartpole_report):

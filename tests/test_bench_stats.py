@@ -106,3 +106,27 @@ def test_performance_profile_is_the_fraction_of_runs_above_tau():
     expected = [np.mean([np.mean(t > tau) for t in tasks]) for tau in taus]
     np.testing.assert_allclose(profile, expected)
     assert np.all(low <= profile) and np.all(profile <= high)
+
+
+def test_the_pooled_column_aggregates_only_the_cells_named_and_leaves_the_others_alone():
+    cells = random_cells(3)
+    everything = iqm_and_mean(cells, reps=300)
+    first_two = iqm_and_mean(cells, pooled=[0, 1], reps=300)
+    np.testing.assert_allclose(first_two[0][0, -1], hand_iqm(np.concatenate(cells[:2])))
+    np.testing.assert_allclose(first_two[1][0, -1], np.mean([c.mean() for c in cells[:2]]))
+    for a, b in zip(everything, first_two):  # each cell's estimate and interval are the same
+        np.testing.assert_array_equal(a[:, :-1], b[:, :-1])
+
+
+@pytest.mark.parametrize("runs", [2, 3])
+def test_an_iqm_of_fewer_than_the_minimum_runs_is_the_mean(runs):
+    scores = np.array([0.0, 1.0, 100.0][:runs])
+    iqms, means = iqm_and_mean([scores], reps=50)
+    assert runs < stats.MIN_RUNS_FOR_IQM
+    assert iqms[0][0] == pytest.approx(means[0][0])  # nothing trimmed
+
+
+def test_from_the_minimum_runs_on_the_iqm_trims():
+    scores = np.array([0.0, 1.0, 2.0, 100.0][: stats.MIN_RUNS_FOR_IQM])
+    iqms, means = iqm_and_mean([scores], reps=50)
+    assert iqms[0][0] == pytest.approx(1.5) != means[0][0]  # the best and the worst dropped

@@ -116,6 +116,82 @@ def test_a_32_dimension_method_is_compared_with_deeps_on_32_dimensions():
         line.split(" | ")[0].removeprefix("| "): line
         for line in tables.format_improvement("randomized-frontier", runs).splitlines()[2:]
     }
-    assert rows["SAC, 32 dims"].endswith("| 2 / 3 | 1.00 | [1.00, 1.00] |")
-    assert rows["SAC"].endswith("| 3 / 2 | 0.00 | [0.00, 0.00] |")
+    assert (
+        "| DeePS, 32 dims | Return | sigma 1.0 | 2 / 3 | 1.00 | [1.00, 1.00] |"
+        in rows["SAC, 32 dims"]
+    )
+    assert "| DeePS | Return | sigma 1.0 | 3 / 2 | 0.00 | [0.00, 0.00] |" in rows["SAC"]
     assert "DeePS, 32 dims" not in rows  # DeePS is not compared with itself
+
+
+def improvement_rows(experiment: str, runs: list[dict]) -> dict[str, list[str]]:
+    lines = tables.format_improvement(experiment, runs).splitlines()[2:]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    return {cells[0]: cells for cells in rows}
+
+
+def test_the_probability_of_improvement_compares_like_with_like():
+    """alpha_0 = 1 against alpha_0 = 1 and 32 dimensions against 32: on the noise frontier SAC
+    at alpha_0 = 1 meets DeePS at alpha_0 = 1 (which loses every pair), not DeePS at 0.01
+    (which wins every pair); no DeePS arm is compared with another."""
+    runs = (
+        cell("deeps", 2.0, [200.0, 190.0])
+        + cell("deeps-alpha1", 2.0, [10.0, 20.0])
+        + cell("sac-alpha1", 2.0, [100.0, 150.0, 120.0])
+        + cell("deeps-alpha1-32d", 1.0, [200.0, 200.0])
+        + cell("sac-alpha1-32d", 1.0, [6.0, 7.0])
+        + cell("deeps-32d", 1.0, [0.0])
+    )
+    rows = improvement_rows("noise-frontier", runs)
+    assert sorted(rows) == ["SAC, α₀ = 1", "SAC, α₀ = 1, 32 dims"]
+    assert rows["SAC, α₀ = 1"][1:7] == [
+        "DeePS, α₀ = 1", "Return", "sigma 2.0", "2 / 3", "0.00", "[0.00, 0.00]",
+    ]  # fmt: skip
+    assert rows["SAC, α₀ = 1, 32 dims"][1] == "DeePS, α₀ = 1, 32 dims"
+    assert tables.deeps_counterpart("sparse-cartpole", "dbc-alpha1") == "deeps-alpha1"
+    assert tables.deeps_counterpart("sparse-cartpole", "deeps-model-only") == "deeps"
+    assert tables.deeps_counterpart("noise-frontier", "deeps-alpha1") is None  # itself
+
+
+def test_a_point_interval_says_why():
+    """Tied at sigma = 0, DeePS above every run at 1.0: 0.75 on every resample; where the runs
+    overlap the interval has a width and no note."""
+    runs = cell("deeps", 0.0, [200.0] * 3) + cell("sac", 0.0, [200.0] * 2)
+    runs += cell("deeps", 1.0, [150.0, 200.0]) + cell("sac", 1.0, [10.0, 20.0, 30.0])
+    runs += cell("dbc", 1.0, [100.0, 160.0, 199.0]) + cell("dbc", 0.0, [120.0, 210.0])
+    rows = improvement_rows("sparse-cartpole", runs)
+    assert rows["SAC"][5:] == [
+        "0.75",
+        "[0.75, 0.75]",
+        "point interval: every pair tied at sigma 0.0; every DeePS run above every X run at "
+        "sigma 1.0, so no resample can vary it",
+    ]
+    low, high = rows["DBC"][6].strip("[]").split(", ")
+    assert low != high and rows["DBC"][7] == ""
+
+
+def test_the_over_sigma_column_covers_only_the_levels_every_row_has():
+    """SAC at 0, 0.5 and 1; DBC at 0.5 and 1: the column pools 0.5 and 1 for both, SAC's sigma
+    = 0 runs (at 200) left out; with 3 runs a cell's IQM is marked as the mean."""
+    runs = cell("sac", 0.0, [200.0] * 4) + cell("sac", 0.5, [20.0] * 4)
+    runs += cell("sac", 1.0, [60.0] * 4)
+    runs += cell("dbc", 0.5, [100.0, 100.0, 100.0]) + cell("dbc", 1.0, [0.0, 0.0, 0.0])
+    assert tables.pooled_settings("sparse-cartpole", runs) == [0.5, 1.0]
+    text = tables.format_statistics("sparse-cartpole", runs)
+    iqm, mean = text[: text.index("Mean:")], text[text.index("Mean:") :]
+    assert table_row(iqm, "method")[-2] == "over common sigma"
+    assert table_row(iqm, "SAC")[-2] == "0.200 [0.200, 0.200]"  # (20 + 60) / 2 / 200
+    assert table_row(mean, "SAC")[-2] == "0.200 [0.200, 0.200]"
+    assert table_row(iqm, "DBC")[2] == "0.500 [0.500, 0.500] (mean)"
+    assert table_row(mean, "DBC")[2] == "0.500 [0.500, 0.500]"
+    assert table_row(iqm, "SAC")[1] == "1.000 [1.000, 1.000]"  # 4 runs: an IQM
+    runs += cell("deeps", 1.0, [200.0] * 4)  # only sigma = 1 in common: no such column
+    assert tables.pooled_settings("sparse-cartpole", runs) == [1.0]
+    text = tables.format_statistics("sparse-cartpole", runs)
+    assert table_row(text, "method") == [
+        "method",
+        "sigma = 0.0",
+        "sigma = 0.5",
+        "sigma = 1.0",
+        "runs",
+    ]

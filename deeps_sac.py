@@ -127,6 +127,8 @@ class Args:
     """width of the encoder phi and of its output"""
     hidden_dim: int = 256
     """width of the actor and Q-head hidden layers (experiment 2: 128)"""
+    log_std_min: float = -10.0
+    """floor of the policy's log sigma (the SAC authors' code; CleanRL's SAC uses -5)"""
     lr_decay: float = 1.0
     """every learning rate is multiplied by this every 1,000 environment steps (experiment 2: 0.99)"""
     eval_frequency: int = 2_000
@@ -185,6 +187,7 @@ def check_args(args: Args) -> list[str]:
         "init_alpha": POSITIVE,
         "feature_dim": POSITIVE,
         "hidden_dim": POSITIVE,
+        "log_std_min": (lambda v: -math.inf < v < 2.0, "be a finite number < 2 (LOG_STD_MAX)"),
         "lr_decay": POSITIVE,
         "eval_frequency": POSITIVE,
         "eval_episodes": POSITIVE,
@@ -288,10 +291,18 @@ LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 
 
 class Actor(nn.Module):
-    """Squashed Gaussian policy on phi(s): hidden-hidden ReLU -> mean, log sigma in [-10, 2]."""
+    """Squashed Gaussian policy on phi(s): hidden-hidden ReLU -> mean, log sigma in
+    [log_std_min, 2]."""
 
-    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int = 256):
+    def __init__(
+        self,
+        feature_dim: int,
+        action_dim: int,
+        hidden_dim: int = 256,
+        log_std_min: float = LOG_STD_MIN,
+    ):
         super().__init__()
+        self.log_std_min = log_std_min
         self.trunk = nn.Sequential(
             layer_init(nn.Linear(feature_dim, hidden_dim)),
             nn.ReLU(inplace=True),
@@ -304,7 +315,7 @@ class Actor(nn.Module):
     def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = self.trunk(h)
         log_std = torch.tanh(self.fc_logstd(x))
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        log_std = self.log_std_min + 0.5 * (LOG_STD_MAX - self.log_std_min) * (log_std + 1)
         return self.fc_mean(x), log_std
 
     def get_action(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -793,7 +804,7 @@ if __name__ == "__main__":
     encoder = Encoder(obs_dim, args.feature_dim, max_norm).to(device)
     qf1 = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
     qf2 = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
-    actor = Actor(args.feature_dim, action_dim, args.hidden_dim).to(device)
+    actor = Actor(args.feature_dim, action_dim, args.hidden_dim, args.log_std_min).to(device)
     encoder_target = Encoder(obs_dim, args.feature_dim, max_norm).to(device)
     qf1_target = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)
     qf2_target = QNetwork(args.feature_dim, action_dim, args.hidden_dim).to(device)

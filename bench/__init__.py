@@ -14,6 +14,7 @@ Modules, each depending only on those listed before it:
   options       the subcommands' options (flags, defaults, help)
   local         the local launcher (a pool of worker processes)
   slurm         the Slurm launcher (a submitit job array)
+  check         `check`: same-seed short runs at each commit of the tables -> results/commit-check.md
   timing        timers and the machine's floors of the speed measurement
   speed         `speed`: results/speed.md (programs it runs: speed_programs/)
   cli           the command line

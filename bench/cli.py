@@ -1,10 +1,11 @@
-"""The command line: `run`, `report`, `diagnostics` and `speed` (python benchmark.py SUBCOMMAND
+"""The command line: `run`, `report`, `diagnostics`, `check` and `speed` (python benchmark.py SUBCOMMAND
 --help, or deeps-bench SUBCOMMAND --help).
 
 Usage:
     python benchmark.py run --experiment randomized-cartpole --seeds 2 --workers 2
     python benchmark.py run --experiment crossing --seeds 5 --workers 8 --dry-run
     python benchmark.py report --experiment randomized-cartpole
+    python benchmark.py check          # same-seed short runs at each commit of the tables
     python benchmark.py speed          # steps/s of every script on a short run -> results/speed.md
 
 `run` starts each script invocation of the grid on a pool of worker processes (one torch
@@ -24,14 +25,16 @@ from __future__ import annotations
 import os
 import shlex
 import sys
+from pathlib import Path
 from typing import Optional
 
 import tyro
 
 from bench import local, slurm
+from bench.check import commit_check
 from bench.diagnostics import write_diagnostics_report
 from bench.experiments import PROJECT_DIR, Job, build_grid
-from bench.options import DiagnosticsOptions, ReportOptions, RunOptions, SpeedOptions
+from bench.options import CheckOptions, DiagnosticsOptions, ReportOptions, RunOptions, SpeedOptions
 from bench.report import write_report
 from bench.speed import measure_speed
 
@@ -70,6 +73,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             "run": RunOptions,
             "report": ReportOptions,
             "diagnostics": DiagnosticsOptions,
+            "check": CheckOptions,
             "speed": SpeedOptions,
         },
         args=argv,
@@ -87,6 +91,13 @@ def main(argv: Optional[list[str]] = None) -> int:
             return 2
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
+    if isinstance(cmd, CheckOptions):
+        outcomes = commit_check(list(cmd.experiments), cmd.root, Path(cmd.out), cmd.work_dir)
+        differ = [
+            o for o in outcomes if o["result"] != "identical" and "final code" not in o["result"]
+        ]
+        print(f"{len(outcomes)} (commit, method) pairs, {len(differ)} not identical; {cmd.out}")
+        return 1 if differ else 0
     if isinstance(cmd, SpeedOptions):
         measure_speed(cmd)
         return 0

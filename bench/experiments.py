@@ -37,6 +37,14 @@ NOISE_LEVELS = (0.0, 0.1, 0.2, 0.5, 1.0)  # SPEC 2.1, Decision: the project's si
 # The project's extension (not the paper's): where on the noise axis each method breaks.
 FRONTIER_NOISE_LEVELS = (1.0, 2.0, 4.0)
 ALPHA1 = "--init-alpha 1.0"  # a standard SAC's initial temperature, beside the paper's 0.01
+# A standard SAC's values where the SAC-family scripts have a flag for them (CleanRL's
+# sac_continuous_action.py): batch 256, actor lr 3e-4, 5,000 random steps and no burst of
+# updates, a 1M buffer, targets every step, log sigma >= -5; the encoder stays.
+STANDARD_SAC = (
+    "--batch-size 256 --q-lr 1e-3 --policy-lr 3e-4 --init-alpha 1.0 --learning-starts 5000 "
+    "--no-initial-burst --buffer-size 1000000 --tau 0.005 --target-network-frequency 1 "
+    "--log-std-min -5"
+)
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -106,6 +114,24 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         ),
         "deeps-alpha1-32d": ("DeePS, α₀ = 1, 32 dims", "deeps_sac.py", f"{ALPHA1} --noise-dims 32"),
         "deeps-32d": ("DeePS, 32 dims", "deeps_sac.py", "--noise-dims 32"),
+        "deeps-model-only-alpha1": (
+            "DeePS, model only, α₀ = 1",
+            "deeps_sac.py",
+            f"--deeps-coef 0 {ALPHA1}",
+        ),
+        # SAC at a standard SAC's values, and DeePS at the same (sigma = 2 and 4; 32 dims at 1)
+        "sac-standard": ("SAC, standard values", "sac_continuous_cartpole.py", STANDARD_SAC),
+        "deeps-standard": ("DeePS, standard values", "deeps_sac.py", STANDARD_SAC),
+        "sac-standard-32d": (
+            "SAC, standard values, 32 dims",
+            "sac_continuous_cartpole.py",
+            f"{STANDARD_SAC} --noise-dims 32",
+        ),
+        "deeps-standard-32d": (
+            "DeePS, standard values, 32 dims",
+            "deeps_sac.py",
+            f"{STANDARD_SAC} --noise-dims 32",
+        ),
     },
 }
 # The randomized-reward task of randomized-cartpole on noise-frontier's axis: where SAC, DBC and
@@ -120,11 +146,7 @@ METHODS["randomized-frontier"] = {
 }
 # MuJoCo locomotion with distractors (SPEC 12): a standard SAC's values where the scripts have
 # the flag (CleanRL's sac_continuous_action.py), no initial burst, 100,000 steps.
-MUJOCO_FLAGS = (
-    "--batch-size 256 --q-lr 1e-3 --policy-lr 3e-4 --init-alpha 1.0 --learning-starts 5000 "
-    "--no-initial-burst --buffer-size 1000000 --tau 0.005 --target-network-frequency 1 "
-    "--eval-frequency 5000 --eval-episodes 10"
-)
+MUJOCO_FLAGS = f"{STANDARD_SAC} --eval-frequency 5000 --eval-episodes 10"
 MUJOCO_TASKS = {
     "halfcheetah": ("HalfCheetah", "HalfCheetah-v5"),
     "walker2d": ("Walker2d", "Walker2d-v5"),
@@ -153,6 +175,10 @@ METHOD_NOISE_LEVELS = {
     experiment: {m: (1.0,) for m in METHODS[experiment] if m.endswith("-32d")}
     for experiment in FRONTIER_EXPERIMENTS
 }
+# the standard-values arms where SAC at alpha_0 = 1 collapses: sigma = 2 and 4
+METHOD_NOISE_LEVELS["noise-frontier"].update(
+    {"sac-standard": (2.0, 4.0), "deeps-standard": (2.0, 4.0)}
+)
 DEFAULT_NOISE_LEVELS = {experiment: FRONTIER_NOISE_LEVELS for experiment in FRONTIER_EXPERIMENTS}
 # The distractors are N(0, 1); the methods without them append none (--noise-dims 0).
 DEFAULT_NOISE_LEVELS["mujoco-distractors"] = (1.0,)

@@ -93,6 +93,21 @@ class DiagnosticsOptions:
 
 
 @dataclass
+class CheckOptions:
+    """Rerun a short same-seed run of every (commit, method) the experiments' runs were made at,
+    at that commit and at the final code (HEAD), and compare them bitwise."""
+
+    experiments: tuple[Experiment, ...] = ("sparse-cartpole", "crossing")
+    """the experiments whose runs' commits are checked"""
+    root: str = "results/summaries"
+    """where the run folders are"""
+    out: str = "results/commit-check.md"
+    """the page written (and its outcomes beside it as .json)"""
+    work_dir: Annotated[Optional[str], _hint("DIR", "the system's temporary folder")] = None
+    """where the commits' checkouts and the short runs go (removed at the end)"""
+
+
+@dataclass
 class SpeedOptions:
     """Speed of every script on a short run at its defaults, beside a baseline revision's, and
     the machine's floors: its matmul rate and MiniGrid's random-action rate."""

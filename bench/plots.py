@@ -33,8 +33,11 @@ VARIANT_STYLES = {  # variant -> (matplotlib linestyle, its name in a caption)
     "-none": ((0, (6, 3)), "long dashed"),
     "-normalize": ((0, (2, 2, 6, 2)), "short-long dashed"),
     "-normalize-ir": ((0, (4, 1, 4, 1, 1, 1)), "dash-dash-dotted"),
+    "-standard": ((0, (3, 3)), "evenly dashed"),
+    "-standard-32d": ((0, (1, 2)), "loosely dotted"),
+    "-model-only-alpha1": ((0, (5, 2, 1, 2)), "loose dash-dotted"),
 }
-EXTRA_STYLES = [((0, (3, 3)), "evenly dashed"), ((0, (7, 1)), "long dashes")]
+EXTRA_STYLES = [((0, (7, 1)), "long dashes"), ((0, (2, 4)), "sparse dashes")]
 BAND = "shaded: 95% Student-t interval of that mean"
 
 

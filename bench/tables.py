@@ -149,13 +149,14 @@ def improvement_scores(experiment: str) -> list[tuple[str, str, str]]:
 
 # The variants a like-for-like comparison keeps apart: a method with one meets the DeePS arm
 # with the same (the same initial temperature alpha_0, the same number of noise dimensions).
-COMPARED_VARIANTS = ("-alpha1", "-32d")
+COMPARED_VARIANTS = ("-alpha1", "-standard", "-32d")
 
 
 def deeps_counterpart(experiment: str, method: str) -> Optional[str]:
-    """The DeePS arm a method is compared with: the one with the same alpha_0 and noise
-    dimensions (a `-alpha1` method meets `deeps-alpha1`, a `-32d` one `deeps-32d`, both
-    `deeps-alpha1-32d`); None where the experiment has no such arm, or the method is that arm."""
+    """The DeePS arm a method is compared with: the one with the same alpha_0 (or standard
+    values) and noise dimensions (a `-alpha1` method meets `deeps-alpha1`, a `-32d` one
+    `deeps-32d`, both `deeps-alpha1-32d`, a `-standard` one `deeps-standard`); None where the
+    experiment has no such arm, or the method is that arm."""
     arm = "deeps" + "".join(v for v in COMPARED_VARIANTS if v in method)
     return arm if arm in METHODS[experiment] and arm != method else None
 

@@ -31,6 +31,19 @@ RANDOMIZED_ATTRS = {
 }
 
 
+# A standard SAC's values (CleanRL's sac_continuous_action.py) where the scripts have the flag.
+STANDARD = (
+    *("--batch-size", "256", "--q-lr", "1e-3", "--policy-lr", "3e-4", "--init-alpha", "1.0"),
+    *("--learning-starts", "5000", "--no-initial-burst", "--buffer-size", "1000000"),
+    *("--tau", "0.005", "--target-network-frequency", "1", "--log-std-min", "-5"),
+)
+STANDARD_ATTRS = {
+    **{"batch_size": 256, "q_lr": 1e-3, "policy_lr": 3e-4, "init_alpha": 1.0, "tau": 0.005},
+    **{"learning_starts": 5000, "initial_burst": False, "buffer_size": 1_000_000},
+    **{"target_network_frequency": 1, "log_std_min": -5.0},
+}
+
+
 IR, NO_IR = {"intrinsic_reward": True}, {"intrinsic_reward": False}
 
 
@@ -122,6 +135,23 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             {"init_alpha": 1.0, "noise_dims": 32},
         ),
         "deeps-32d": ("deeps_sac.py", ("--noise-dims", "32"), {"noise_dims": 32}),
+        "deeps-model-only-alpha1": (
+            "deeps_sac.py",
+            ("--deeps-coef", "0", "--init-alpha", "1.0"),
+            {"deeps_coef": 0.0, "init_alpha": 1.0},
+        ),
+        "sac-standard": ("sac_continuous_cartpole.py", STANDARD, STANDARD_ATTRS),
+        "deeps-standard": ("deeps_sac.py", STANDARD, STANDARD_ATTRS),
+        "sac-standard-32d": (
+            "sac_continuous_cartpole.py",
+            (*STANDARD, "--noise-dims", "32"),
+            {**STANDARD_ATTRS, "noise_dims": 32},
+        ),
+        "deeps-standard-32d": (
+            "deeps_sac.py",
+            (*STANDARD, "--noise-dims", "32"),
+            {**STANDARD_ATTRS, "noise_dims": 32},
+        ),
     },
     "randomized-frontier": {
         "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
@@ -147,16 +177,10 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
 
 
 # mujoco-distractors (SPEC 12): CleanRL's SAC values, no burst, 0 or 32 distractor dimensions.
-MUJOCO = (
-    *("--batch-size", "256", "--q-lr", "1e-3", "--policy-lr", "3e-4", "--init-alpha", "1.0"),
-    *("--learning-starts", "5000", "--no-initial-burst", "--buffer-size", "1000000"),
-    *("--tau", "0.005", "--target-network-frequency", "1", "--eval-frequency", "5000"),
-    *("--eval-episodes", "10"),
-)
+MUJOCO = (*STANDARD, *("--eval-frequency", "5000", "--eval-episodes", "10"))
 MUJOCO_ATTRS = {
-    **{"batch_size": 256, "q_lr": 1e-3, "policy_lr": 3e-4, "init_alpha": 1.0, "tau": 0.005},
-    **{"learning_starts": 5000, "initial_burst": False, "buffer_size": 1_000_000},
-    **{"target_network_frequency": 1, "eval_frequency": 5000, "eval_episodes": 10},
+    **STANDARD_ATTRS,
+    **{"eval_frequency": 5000, "eval_episodes": 10},
     **{"lr_decay": 1.0, "sparsity": 0.01, "randomize_rewards": False},
 }
 GRIDS["mujoco-distractors"] = {
@@ -187,7 +211,12 @@ SETTINGS = {
 
 # Methods that run at some settings only: the 32-dimension frontiers at sigma = 1.
 ONLY_AT = {
-    **{("noise-frontier", m): (1.0,) for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")},
+    **{
+        ("noise-frontier", m): (1.0,)
+        for m in ("sac-alpha1-32d", "deeps-alpha1-32d", "deeps-32d")
+        + ("sac-standard-32d", "deeps-standard-32d")
+    },
+    **{("noise-frontier", m): (2.0, 4.0) for m in ("sac-standard", "deeps-standard")},
     **{("randomized-frontier", m): (1.0,) for m in ("sac-32d", "dbc-32d", "deeps-32d")},
 }
 

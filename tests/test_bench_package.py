@@ -22,6 +22,7 @@ ORDER = [
     "options",
     "local",
     "slurm",
+    "check",
     "timing",
     "speed",
     "cli",

@@ -61,6 +61,7 @@ def test_cartpole_options_and_unusable_envs_are_one_line_errors(tmp_path):
         ("--seed", "1000"): "--seed must lie in 0 .. 999",
         ("--seed", "-1"): "--seed must lie in 0 .. 999",
         ("--learning-starts", "50", "--total-timesteps", "10"): "--learning-starts must lie in 0",
+        ("--log-std-min", "2"): "--log-std-min must be a finite number < 2",
         ("--run-dir", str(tmp_path / "a_file" / "runs")): "error: cannot create the run folder",
     }
     (tmp_path / "a_file").write_text("not a folder")
@@ -158,6 +159,23 @@ def test_an_interrupted_run_says_one_line_and_leaves_a_marked_summary(signum, na
     curve = summary["eval_curve"]
     assert len(curve) >= 2 and summary["metrics"]["final_eval_return"] == curve[-1][1]
     assert list((tmp_path / "r").glob("events.out.tfevents.*"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("floor", [-10.0, -5.0])
+def test_the_policys_log_sigma_spans_its_floor_to_2(script, floor):
+    """log sigma = floor + (2 - floor) (tanh(x) + 1) / 2: the floor for x -> -inf, 2 for
+    x -> +inf, their midpoint at x = 0; --log-std-min sets the floor (default -10)."""
+    mod = MODULES[script]
+    args = mod.Args() if floor == -10.0 else mod.Args(log_std_min=floor)
+    assert args.log_std_min == floor
+    actor = mod.Actor(8, 1, 16, args.log_std_min)
+    for bias, expected in ((-100.0, floor), (100.0, 2.0), (0.0, (floor + 2.0) / 2)):
+        with torch.no_grad():
+            actor.fc_logstd.weight.zero_()
+            actor.fc_logstd.bias.fill_(bias)
+        _, log_std = actor(torch.randn(4, 8))
+        assert torch.allclose(log_std, torch.full_like(log_std, expected)), (bias, log_std)
 
 
 def test_rescaled_actions_reach_the_env_bounds():

@@ -33,13 +33,23 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 SAC_FAMILY = ("sac_continuous_cartpole.py", "dbc_sac.py", "deeps_sac.py")
 PPO_FAMILY = ("ppo_crossing.py", "rapid_ppo.py", "dbc_ppo_crossing.py", "deeps_ppo_crossing.py")
 
+SAC_FEATURE_TESTS = (
+    "tests/test_sac_features.py::test_without_the_initial_burst_learning_makes_one_update_per_step",
+    "tests/test_sac_features.py::test_the_policys_log_sigma_spans_its_floor_to_2",
+)
 # The tests each script's mutants run: its cases of the rule tests (ids name the script) and
 # the unit tests of its method.
 TESTS = {
-    "sac_continuous_cartpole.py": ["tests/test_sac_rules.py", "-k", "sac_continuous_cartpole"],
+    "sac_continuous_cartpole.py": [
+        "tests/test_sac_rules.py",
+        *SAC_FEATURE_TESTS,
+        "-k",
+        "sac_continuous_cartpole",
+    ],
     **{
         script: [
             "tests/test_sac_rules.py",
+            *SAC_FEATURE_TESTS,
             "tests/test_dbc_sac.py",  # with -k, the cases of this script
             "tests/test_deeps_sac.py",
             "tests/test_sac_scripts.py::test_replay_buffer_transitions",

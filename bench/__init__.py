@@ -10,6 +10,7 @@ Modules, each depending only on those listed before it:
   tables        the report's Markdown tables
   plots         the report's figures
   report        `report`: results/<experiment>.md and its figures
+  mujoco        `report` of mujoco-distractors: per task and setting, in the task's return
   diagnostics   `diagnostics`: results/<experiment>-metric.md and .png
   options       the subcommands' options (flags, defaults, help)
   local         the local launcher (a pool of worker processes)

@@ -34,6 +34,7 @@ from bench import local, slurm
 from bench.check import commit_check
 from bench.diagnostics import write_diagnostics_report
 from bench.experiments import PROJECT_DIR, Job, build_grid
+from bench.mujoco import write_mujoco_report
 from bench.options import CheckOptions, DiagnosticsOptions, ReportOptions, RunOptions, SpeedOptions
 from bench.report import write_report
 from bench.speed import measure_speed
@@ -83,12 +84,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 0
     if isinstance(cmd, ReportOptions):
         if cmd.experiment == "mujoco-distractors":  # its scores are not the cart-pole's 0 .. 200
-            print(
-                "error: the mujoco-distractors report (per task and setting, and the drop from no "
-                "distractors to 32 dimensions) is not written yet; `run` and `diagnostics` work",
-                file=sys.stderr,
-            )
-            return 2
+            write_mujoco_report(cmd.root, cmd.out_dir)
+            return 0
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
     if isinstance(cmd, CheckOptions):

@@ -166,7 +166,11 @@ def test_benchmark_py_and_deeps_bench_run_the_cli(tmp_path):
     assert '[project.scripts]\ndeeps-bench = "bench.cli:main"\n' in pyproject
 
 
-def test_the_mujoco_report_is_refused_until_it_exists(capsys):
-    """Its returns are not the cart-pole's 0 .. 200, so the generic report would mislabel them."""
-    assert cli.main(["report", "--experiment", "mujoco-distractors"]) == 2
-    assert "mujoco-distractors report" in capsys.readouterr().err
+def test_the_mujoco_report_is_its_own(tmp_path, monkeypatch):
+    """Its returns are not the cart-pole's 0 .. 200: `report` hands it to bench.mujoco."""
+    calls = []
+    monkeypatch.setattr(cli, "write_mujoco_report", lambda *a: calls.append(a))
+    monkeypatch.setattr(cli, "write_report", lambda *a: pytest.fail("the cart-pole report"))
+    argv = ["report", "--experiment", "mujoco-distractors", "--root", str(tmp_path)]
+    assert cli.main(argv) == 0
+    assert calls == [(str(tmp_path), "results")]

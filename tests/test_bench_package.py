@@ -18,6 +18,7 @@ ORDER = [
     "tables",
     "plots",
     "report",
+    "mujoco",
     "diagnostics",
     "options",
     "local",

@@ -55,6 +55,7 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         "sac": ("SAC", "sac_continuous_cartpole.py", ""),
         "dbc": ("DBC", "dbc_sac.py", ""),
         "dbc-ir": ("DBC w/ ir", "dbc_sac.py", "--intrinsic-reward"),
+        "dbc-normalize": ("DBC, normalize", "dbc_sac.py", "--latent-constraint normalize"),
         "deeps": ("DeePS", "deeps_sac.py", ""),
         "deeps-ir": ("DeePS w/ ir", "deeps_sac.py", "--intrinsic-reward"),
         "deeps-none": ("DeePS, no constraint", "deeps_sac.py", "--latent-constraint none"),

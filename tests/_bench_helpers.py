@@ -54,6 +54,11 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
         "sac": ("sac_continuous_cartpole.py", (), {"sparsity": 0.01}),
         "dbc": ("dbc_sac.py", (), {**NO_IR, "latent_constraint": "none"}),
         "dbc-ir": ("dbc_sac.py", ("--intrinsic-reward",), {**IR, "latent_constraint": "none"}),
+        "dbc-normalize": (
+            "dbc_sac.py",
+            ("--latent-constraint", "normalize"),
+            {**NO_IR, "latent_constraint": "normalize"},
+        ),
         "deeps": ("deeps_sac.py", (), {**NO_IR, "latent_constraint": "projection"}),
         "deeps-ir": (
             "deeps_sac.py",

@@ -97,8 +97,14 @@ class CheckOptions:
     """Rerun a short same-seed run of every (commit, method) the experiments' runs were made at,
     at that commit and at the final code (HEAD), and compare them bitwise."""
 
-    experiments: tuple[Experiment, ...] = ("sparse-cartpole", "crossing")
-    """the experiments whose runs' commits are checked"""
+    experiments: tuple[Experiment, ...] = (
+        "sparse-cartpole",
+        "randomized-cartpole",
+        "crossing",
+        "noise-frontier",
+        "randomized-frontier",
+    )
+    """the experiments whose runs' commits are checked (default: those with a results page)"""
     root: str = "results/summaries"
     """where the run folders are"""
     out: str = "results/commit-check.md"

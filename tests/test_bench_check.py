@@ -143,3 +143,21 @@ def test_the_short_runs_reach_every_scripts_update(tmp_path):
             assert args.aggregation_start < args.total_timesteps
         if hasattr(args, "num_steps"):
             assert args.total_timesteps >= 4 * args.num_steps  # several PPO updates
+
+
+@pytest.mark.parametrize(
+    "results, code",
+    [(["identical", "the final code itself"], 0), (["identical", "differs"], 1)],
+)
+def test_the_check_command_fails_when_a_commit_computes_differently(results, code, monkeypatch):
+    from bench import cli
+
+    calls = []
+
+    def fake_check(experiments, root, out, work_dir):
+        calls.append((experiments, root, str(out)))
+        return [{"result": r} for r in results]
+
+    monkeypatch.setattr(cli, "commit_check", fake_check)
+    assert cli.main(["check", "--experiments", "crossing", "--root", "r"]) == code
+    assert calls == [(["crossing"], "r", "results/commit-check.md")]

@@ -26,6 +26,7 @@ def test_the_results_page_lists_a_command_for_every_committed_table():
         f"{exp}-metric.md" if kind == "diagnostics" else f"{exp}.md" for kind, exp, _ in COMMANDS
     }
     committed = {p.name for p in RESULTS.glob("*.md")} - {"README.md", "speed.md"}
+    committed -= {p.name for p in RESULTS.glob("commit-check*.md")}  # `benchmark.py check`
     assert listed == committed
 
 

@@ -75,9 +75,14 @@ def test_run_flags_are_the_first_fields_of_args_and_kept_by_eval_model(script):
     assert names[len(run_flags) - 1] == "env_id"  # the env comes first after the run flags
 
 
+# Flags for which -1 is a valid value, and a value that is not.
+INVALID = {"log_std_min": 2.0}  # the policy's log sigma floor must lie below its ceiling, 2
+
+
 @pytest.mark.parametrize("script", ALL_SCRIPTS)
 def test_every_numeric_flag_has_a_rule_and_the_defaults_pass(script):
-    """No implicit rule: each int or float flag set to -1 is named in check_args' errors."""
+    """No implicit rule: each int or float flag set to -1 (or to INVALID's value, where -1 is
+    valid) is named in check_args' errors."""
     mod = module(script)
     defaults = mod.Args()
     assert mod.check_args(defaults) == []
@@ -88,7 +93,8 @@ def test_every_numeric_flag_has_a_rule_and_the_defaults_pass(script):
     ]
     assert "seed" in numeric and len(numeric) > 15
     for name in numeric:
-        errors = mod.check_args(dataclasses.replace(defaults, **{name: -1}))
+        bad = INVALID.get(name, -1)
+        errors = mod.check_args(dataclasses.replace(defaults, **{name: bad}))
         flag = "--" + name.replace("_", "-")
         assert any(e.startswith(f"{flag} must") for e in errors), (name, errors)
 

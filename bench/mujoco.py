@@ -14,8 +14,8 @@ import numpy as np
 
 from bench import stats
 from bench.experiments import MUJOCO_TASKS
-from bench.plots import BAND, cell_curves, finish, method_styles
-from bench.runs import final_scores, known_code, load_runs, run_curve
+from bench.plots import BAND, draw_cell, finish, method_styles
+from bench.runs import final_scores, known_code, load_runs
 from bench.tables import format_code_versions, format_interval
 
 EXPERIMENT = "mujoco-distractors"
@@ -121,7 +121,6 @@ def plot_mujoco_curves(runs: list[dict], tasks: list[str], out_png: Path) -> Non
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy import stats as scipy_stats
 
     panels = [(task, setting, name) for task in tasks for setting, name in SETTINGS]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
@@ -130,23 +129,9 @@ def plot_mujoco_curves(runs: list[dict], tasks: list[str], out_png: Path) -> Non
     for ax, (task, setting, name) in zip(axes[0], panels):
         for base in styles:
             chosen = [r for r in runs if r["method"] == f"{base}-{task}{setting}"]
-            curves = [(*run_curve(r, CURVE), bool(r["summary"].get("diverged"))) for r in chosen]
-            curves = [c for c in curves if len(c[0])]
-            if not curves:
-                continue
-            steps, values = cell_curves(curves)
-            mean = values.mean(axis=0)
-            (line,) = ax.plot(steps, mean, label=LABELS[base], **styles[base])
-            legend.setdefault(base, line)
-            if len(values) > 1:
-                half = (
-                    scipy_stats.t.ppf(0.975, len(values) - 1)
-                    * values.std(axis=0, ddof=1)
-                    / np.sqrt(len(values))
-                )
-                ax.fill_between(
-                    steps, mean - half, mean + half, color=styles[base]["color"], alpha=0.12, lw=0
-                )
+            line = draw_cell(ax, chosen, CURVE, LABELS[base], styles[base])
+            if line is not None:
+                legend.setdefault(base, line)
         ax.set_title(f"{MUJOCO_TASKS[task][1]}, {name}")
         ax.set_xlabel("environment steps")
         ax.set_ylabel("evaluation return")

@@ -208,6 +208,25 @@ def cell_curves(
     return steps, np.stack([np.interp(steps, s, v) for s, v, _ in curves])
 
 
+def draw_cell(ax, cell: list[dict], tag: str, label: str, style: dict):
+    """The mean curve of a cell's runs (cell_curves) with its 95% Student-t band (none for a
+    single run); returns the line, or None where no run has the curve."""
+    from scipy import stats
+
+    curves = [(*run_curve(r, tag), bool(r["summary"].get("diverged"))) for r in cell]
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return None
+    steps, values = cell_curves(curves)
+    mean = values.mean(axis=0)
+    (line,) = ax.plot(steps, mean, label=label, **style)
+    if len(values) > 1:
+        half = stats.t.ppf(0.975, len(values) - 1) * values.std(axis=0, ddof=1)
+        half /= np.sqrt(len(values))
+        ax.fill_between(steps, mean - half, mean + half, color=style["color"], alpha=0.12, lw=0)
+    return line
+
+
 def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     """Mean evaluation curve per method with a 95% Student-t confidence band, one panel per
     setting, in method_styles' colour and style (the same in every panel), and one legend for
@@ -216,7 +235,6 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy import stats
 
     noises = sorted({r["noise"] for r in runs if r["noise"] is not None})
     panels = [(f"sigma = {n}", n, metric_columns(experiment)[0][2]) for n in noises]
@@ -230,23 +248,9 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     for ax, (title, noise, tag) in zip(axes[0], panels):
         for m in styles:  # in drawing order: DeePS last
             cell = [r for r in runs if r["method"] == m and r["noise"] == noise]
-            curves = [(*run_curve(r, tag), bool(r["summary"].get("diverged"))) for r in cell]
-            curves = [c for c in curves if len(c[0])]
-            if not curves:
-                continue
-            steps, values = cell_curves(curves)
-            mean = values.mean(axis=0)
-            (line,) = ax.plot(steps, mean, label=METHODS[experiment][m][0], **styles[m])
-            legend.setdefault(m, line)
-            if len(values) > 1:
-                half = (
-                    stats.t.ppf(0.975, len(values) - 1)
-                    * values.std(axis=0, ddof=1)
-                    / np.sqrt(len(values))
-                )
-                ax.fill_between(
-                    steps, mean - half, mean + half, color=styles[m]["color"], alpha=0.12, lw=0
-                )
+            line = draw_cell(ax, cell, tag, METHODS[experiment][m][0], styles[m])
+            if line is not None:
+                legend.setdefault(m, line)
         ax.set_title(title)
         ax.set_xlabel("environment steps")
         ax.set_ylabel(

@@ -6,7 +6,10 @@ with the scripts at that commit and once at the final code (HEAD), here, one tor
 and compares the two summaries bitwise: every metric, curve and diagnostic, the timings and the
 recorded code version and arguments aside. Identical short runs do not prove the full runs
 identical, but a commit whose update differs from the final code's shows up within its first
-updates (every update feeds the next)."""
+updates (every update feeds the next). A commit at which the method's script and envs.py are
+byte for byte the final code's (the scripts import nothing else of the project) computes what
+the final code does on this machine by construction: it is reported as "same source" and not
+rerun."""
 
 from __future__ import annotations
 
@@ -43,6 +46,9 @@ SHORT_RUNS = {
     "dbc_ppo_crossing.py": PPO_SHORT_RUN,
     "deeps_ppo_crossing.py": f"{PPO_SHORT_RUN} --aggregation-start 1024",
 }
+# What a method's computation is made of: its script and the environments beside it.
+COMPUTING_FILES = ("envs.py",)
+SAME_SOURCE = "same source: the script and envs.py are the final code's"
 # What a summary records about the run rather than computes: not compared.
 NOT_COMPARED = {
     "code_version",
@@ -127,6 +133,23 @@ def checkout(commit: str, dest: Path, repo: Path = PROJECT_DIR) -> Path:
     return dest
 
 
+FINAL_ITSELF = "the final code itself"
+
+
+def agrees(outcome: dict) -> bool:
+    """Whether the pair computes what the final code does."""
+    return outcome["result"] in ("identical", FINAL_ITSELF, SAME_SOURCE)
+
+
+def same_source(commit: str, head: str, script: str, repo: Path = PROJECT_DIR) -> bool:
+    """Whether the script and envs.py are byte for byte the same at the two commits."""
+    paths = [script, *COMPUTING_FILES]
+    return (
+        subprocess.run(["git", "diff", "--quiet", commit, head, "--", *paths], cwd=repo).returncode
+        == 0
+    )
+
+
 def run_short(job: Job, cwd: Path) -> tuple[Optional[dict], str]:
     """The job's summary, or None and why not."""
     code = run_job(job, str(cwd))
@@ -138,7 +161,8 @@ def run_short(job: Job, cwd: Path) -> tuple[Optional[dict], str]:
 
 def check_pairs(pairs: list[Pair], work_dir: Path, repo: Path = PROJECT_DIR) -> list[dict]:
     """Each pair's outcome: "identical", "differs" with the paths that differ, or why it could
-    not be compared. The final code is HEAD; a pair at HEAD itself is not rerun."""
+    not be compared. The final code is HEAD; a pair at HEAD itself, or at a commit whose script
+    and envs.py are HEAD's, is not rerun."""
     head = git("rev-parse", "HEAD", cwd=repo)
     trees = {head[:12]: checkout(head, work_dir / "code" / head[:12], repo)}
     finals: dict[tuple[str, str, Optional[float]], tuple[Optional[dict], str]] = {}
@@ -146,7 +170,7 @@ def check_pairs(pairs: list[Pair], work_dir: Path, repo: Path = PROJECT_DIR) -> 
     for pair in pairs:
         outcome = {"pair": pair, "final": head[:12]}
         if head.startswith(pair.commit):
-            outcomes.append({**outcome, "result": "the final code itself"})
+            outcomes.append({**outcome, "result": FINAL_ITSELF})
             continue
         try:
             full = git("rev-parse", "--verify", f"{pair.commit}^{{commit}}", cwd=repo)
@@ -154,6 +178,10 @@ def check_pairs(pairs: list[Pair], work_dir: Path, repo: Path = PROJECT_DIR) -> 
             outcomes.append(
                 {**outcome, "result": f"not a commit of this repository: {pair.commit}"}
             )
+            continue
+        if same_source(full, head, METHODS[pair.experiment][pair.method][1], repo):
+            outcomes.append({**outcome, "result": SAME_SOURCE})
+            print(f"{pair.experiment} {pair.commit} {pair.method}: {SAME_SOURCE}", flush=True)
             continue
         tree = trees.setdefault(pair.commit, checkout(full, work_dir / "code" / pair.commit, repo))
         key = (pair.experiment, pair.method, pair.noise)
@@ -193,7 +221,9 @@ def format_check(outcomes: list[dict], command: str) -> str:
         f"`{SAC_SHORT_RUN}`; PPO family: `{PPO_SHORT_RUN}`, DeePS with `--aggregation-start "
         f"1024` so that its loss is on) with seed {CHECK_SEED}. A commit whose update differs "
         "from the final code's differs within its first updates, since each update feeds the "
-        "next; identical short runs do not show the full runs identical beyond the steps run.",
+        "next; identical short runs do not show the full runs identical beyond the steps run. "
+        "A commit whose script and envs.py are the final code's byte for byte is not rerun: "
+        "it computes the same by construction (the scripts import nothing else of the project).",
         "",
         "| experiment | commit | method | sigma | runs in the table | result |",
         "|---|---|---|---|---|---|",

@@ -31,7 +31,7 @@ from typing import Optional
 import tyro
 
 from bench import local, slurm
-from bench.check import commit_check
+from bench.check import agrees, commit_check
 from bench.diagnostics import write_diagnostics_report
 from bench.experiments import PROJECT_DIR, Job, build_grid
 from bench.mujoco import write_mujoco_report
@@ -90,9 +90,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 0
     if isinstance(cmd, CheckOptions):
         outcomes = commit_check(list(cmd.experiments), cmd.root, Path(cmd.out), cmd.work_dir)
-        differ = [
-            o for o in outcomes if o["result"] != "identical" and "final code" not in o["result"]
-        ]
+        differ = [o for o in outcomes if not agrees(o)]
         print(f"{len(outcomes)} (commit, method) pairs, {len(differ)} not identical; {cmd.out}")
         return 1 if differ else 0
     if isinstance(cmd, SpeedOptions):

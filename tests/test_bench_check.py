@@ -89,8 +89,9 @@ def git(repo, *args) -> str:
     ).stdout.strip()
 
 
-def commit(repo, result, message) -> str:
+def commit(repo, result, message, envs="") -> str:
     (repo / "sac_continuous_cartpole.py").write_text(FAKE_SCRIPT.format(result=result))
+    (repo / "envs.py").write_text(envs)
     (repo / "README.md").write_text(message)  # a commit that changes no computation too
     git(repo, "add", "-A")
     git(repo, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", message)
@@ -103,10 +104,14 @@ def test_a_commit_that_computes_differently_is_told_from_one_that_does_not(tmp_p
     git(repo, "init", "-q")
     old = commit(repo, "0.1 + 0.2", "the old computation: 0.30000000000000004, one bit off")
     same = commit(repo, "3 / 10", "the final computation, written otherwise")
+    other_envs = commit(repo, "0.3", "the final script, other environments", envs="X = 1\n")
+    same_files = commit(repo, "0.3", "the final script and envs.py; another README")
     head = commit(repo, "0.3", "the final code")
     pairs = [
         Pair("sparse-cartpole", old, "sac", 1.0, 3),
         Pair("sparse-cartpole", same, "sac", 1.0, 2),
+        Pair("sparse-cartpole", other_envs, "sac", 1.0, 2),
+        Pair("sparse-cartpole", same_files, "sac", 1.0, 2),
         Pair("sparse-cartpole", head, "sac", 1.0, 1),
         Pair("sparse-cartpole", "0123456789ab", "sac", 1.0, 1),
     ]
@@ -114,9 +119,14 @@ def test_a_commit_that_computes_differently_is_told_from_one_that_does_not(tmp_p
     assert [o["result"] for o in outcomes] == [
         "differs",
         "identical",
+        "identical",  # envs.py differs, so it is rerun (its computation here is the same)
+        check.SAME_SOURCE,
         "the final code itself",
         "not a commit of this repository: 0123456789ab",
     ]
+    assert [check.agrees(o) for o in outcomes] == [False, True, True, True, True, False]
+    ran = {p.name for p in (tmp_path / "work" / "runs").iterdir()}
+    assert ran == {"final", old, same, other_envs}  # the same-source commit was not rerun
     assert outcomes[0]["differences"] == ["/metrics/final_eval_return"]
     assert {o["final"] for o in outcomes} == {head}
     page = format_check(outcomes, "python benchmark.py check")
@@ -147,7 +157,11 @@ def test_the_short_runs_reach_every_scripts_update(tmp_path):
 
 @pytest.mark.parametrize(
     "results, code",
-    [(["identical", "the final code itself"], 0), (["identical", "differs"], 1)],
+    [
+        (["identical", "the final code itself", check.SAME_SOURCE], 0),
+        (["identical", "differs"], 1),
+        (["not a commit of this repository: 0123456789ab"], 1),
+    ],
 )
 def test_the_check_command_fails_when_a_commit_computes_differently(results, code, monkeypatch):
     from bench import cli

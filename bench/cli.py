@@ -37,6 +37,7 @@ from bench.experiments import PROJECT_DIR, Job, build_grid
 from bench.mujoco import write_mujoco_report
 from bench.options import CheckOptions, DiagnosticsOptions, ReportOptions, RunOptions, SpeedOptions
 from bench.report import write_report
+from bench.runs import is_finished
 from bench.speed import measure_speed
 
 
@@ -115,6 +116,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     if cmd.dry_run:
         for job in jobs:
             print(" ".join(["python", *job.command[1:]]))
+        finished = sum(is_finished(job.run_path) for job in jobs)
+        print(
+            f"# {len(jobs) - finished} of {len(jobs)} runs to do; {finished} finished under "
+            f"{cmd.root} (run skips them)",
+            file=sys.stderr,
+        )
         return 0
     if cmd.launcher == "slurm":
         return launch_on_slurm(cmd, jobs, argv if argv is not None else sys.argv[1:])

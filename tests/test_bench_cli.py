@@ -66,6 +66,24 @@ def test_dry_run_prints_the_commands_and_runs_nothing(
     assert list(tmp_path.iterdir()) == []  # no run folder, no log
 
 
+def test_the_dry_run_counts_the_runs_still_to_do(tmp_path, monkeypatch, capsys):
+    """Finished runs are listed too (the grid's commands), and counted apart on stderr."""
+    monkeypatch.chdir(tmp_path)
+    argv = "run --experiment crossing --seeds 3 --methods ppo rapid --root r --dry-run".split()
+    for name in ("ppo__seed1", "rapid__seed3"):
+        (tmp_path / "r" / "crossing" / name).mkdir(parents=True)
+        (tmp_path / "r" / "crossing" / name / "summary.json").write_text('{"metrics": {}}')
+    interrupted = tmp_path / "r" / "crossing" / "ppo__seed2"
+    interrupted.mkdir()
+    (interrupted / "summary.json").write_text('{"metrics": {}, "interrupted": true}')
+    assert cli.main(argv) == 0
+    captured = capsys.readouterr()
+    assert len(captured.out.splitlines()) == 6
+    assert captured.err.splitlines()[-1] == (
+        "# 4 of 6 runs to do; 2 finished under r (run skips them)"
+    )
+
+
 def test_main_rejects_an_unknown_method(capsys):
     argv = ["run", "--experiment", "crossing", "--methods", "sac", "--dry-run"]
     assert cli.main(argv) == 2

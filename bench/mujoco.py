@@ -16,13 +16,15 @@ from bench import stats
 from bench.experiments import MUJOCO_TASKS
 from bench.plots import BAND, draw_cell, finish, method_styles
 from bench.runs import final_scores, known_code, load_runs
-from bench.tables import format_code_versions, format_interval
+from bench.tables import format_code_versions, format_interval, why_degenerate
 
 EXPERIMENT = "mujoco-distractors"
 BASES = ("sac", "dbc", "deeps", "deeps-model-only")  # in the table's order
 SETTINGS = (("", "no distractors"), ("-32d", "32 dims"))
 LABELS = {"sac": "SAC", "dbc": "DBC", "deeps": "DeePS", "deeps-model-only": "DeePS, model only"}
 METRIC, CURVE = "final_eval_return", "eval/episodic_return"
+GRID_SEEDS = 5  # seeds per cell of the grid in results/README.md
+ONE_RUN = "(one run: no interval)"
 
 
 def task_of(method: str) -> str:
@@ -54,7 +56,11 @@ def format_scores(runs: list[dict], task: str) -> str:
         if not len(clean) and not len(noisy):
             continue
         drop, share = "–", "–"
-        if len(clean) and len(noisy):
+        if len(clean) == 1 and len(noisy) == 1:
+            point = clean.mean() - noisy.mean()
+            drop = f"{point:.0f} (one run each: no interval)"
+            share = f"{100 * point / abs(clean.mean()):.0f}%" if clean.mean() else "–"
+        elif len(clean) and len(noisy):
 
             def difference(a, b):
                 return np.array([a.mean() - b.mean()])
@@ -80,22 +86,23 @@ def format_iqm(runs: list[dict], task: str) -> str:
             scores = cell(runs, base, task, setting)
             if not len(scores):
                 continue
-            iqms, means = stats.iqm_and_mean([scores])
-            iqm = format_interval(*iqms[:, 0], digits=0)
+            if len(scores) == 1:  # a bootstrap of one run is that run: no interval to give
+                iqm = mean = f"{scores[0]:.0f} {ONE_RUN}"
+            else:
+                iqms, means = stats.iqm_and_mean([scores])
+                iqm = format_interval(*iqms[:, 0], digits=0)
+                mean = format_interval(*means[:, 0], digits=0)
             if len(scores) < stats.MIN_RUNS_FOR_IQM:
                 iqm += " (mean)"
-            lines.append(
-                f"| {LABELS[base]} | {name} | {len(scores)} | {iqm} | "
-                f"{format_interval(*means[:, 0], digits=0)} |"
-            )
+            lines.append(f"| {LABELS[base]} | {name} | {len(scores)} | {iqm} | {mean} |")
     return "\n".join(lines)
 
 
 def format_improvement(runs: list[dict], task: str) -> str:
     """P(DeePS > X) for each other method X, task and setting, with its 95% interval."""
     lines = [
-        "| X | setting | runs of DeePS / X | P(DeePS > X) | 95% CI |",
-        "|---|---|---|---|---|",
+        "| X | setting | runs of DeePS / X | P(DeePS > X) | 95% CI | note |",
+        "|---|---|---|---|---|---|",
     ]
     for base in BASES:
         if base == "deeps":
@@ -105,9 +112,10 @@ def format_improvement(runs: list[dict], task: str) -> str:
             if not len(deeps) or not len(other):
                 continue
             point, low, high = stats.probability_of_improvement([deeps], [other])
+            note = why_degenerate([deeps], [other], [name]) if low == high else ""
             lines.append(
                 f"| {LABELS[base]} | {name} | {len(deeps)} / {len(other)} | {point:.2f} "
-                f"| [{low:.2f}, {high:.2f}] |"
+                f"| [{low:.2f}, {high:.2f}] | {note} |"
             )
     return (
         "\n".join(lines) if len(lines) > 2 else "No setting has runs of DeePS and another method."
@@ -158,14 +166,15 @@ def write_mujoco_report(root: str = "bench_runs", out_dir: str = "results") -> P
     diverged = sorted(r["path"].name for r in runs if r["summary"].get("diverged"))
     sections = [
         f"# {EXPERIMENT}: results",
-        f"{len(runs)} finished runs under `{Path(root) / EXPERIMENT}`, "
+        f"{len(runs)} finished run{'s' * (len(runs) != 1)} under `{Path(root) / EXPERIMENT}`, "
         f"{'/'.join(map(str, steps))} environment steps each (short of the usual 1,000,000: "
         "see results/README.md). Score: the final evaluation's mean return over 10 episodes "
         "with the deterministic action, in the task's own return (no maximum to normalize by, "
         "so nothing is pooled over tasks). 32 dims: 32 N(0, 1) distractor dimensions appended "
         "to the state. Intervals: 95% stratified bootstrap (rliable, percentile method, "
         f"{stats.BOOTSTRAP_REPS} resamples of the runs within each cell, seed "
-        f"{stats.BOOTSTRAP_SEED}).",
+        f"{stats.BOOTSTRAP_SEED}). The grid has {GRID_SEEDS} seeds per (method, task, "
+        "setting); a cell with fewer runs (the `runs` columns) is a first look, not a result.",
         format_code_versions(runs),
         f"Left out (no clean code version): {', '.join(left_out) or 'none'}. Diverged (a loss "
         f"became NaN or infinite; scored at the last evaluation): {', '.join(diverged) or 'none'}.",

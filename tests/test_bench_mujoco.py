@@ -103,6 +103,8 @@ def test_the_report_per_task_and_setting_on_known_scores(tmp_path):
     summaries(root, "deeps-halfcheetah", deeps)
     summaries(root, "deeps-halfcheetah-32d", deeps32)
     summaries(root, "dbc-halfcheetah", [900.0, 950.0])  # too few runs for an IQM
+    summaries(root, "deeps-model-only-halfcheetah", [1000.0])  # one run: no interval
+    summaries(root, "deeps-model-only-halfcheetah-32d", [750.0])
     write_mujoco_report(str(root), str(tmp_path / "out"))
     text = (tmp_path / "out" / "mujoco-distractors.md").read_text()
     assert "## Walker2d-v5" not in text  # no runs there
@@ -119,5 +121,16 @@ def test_the_report_per_task_and_setting_on_known_scores(tmp_path):
     # probability of improvement, in the same setting only
     by_hand = hand_probability_of_improvement([np.array(deeps)], [np.array(sac)])
     assert f"| SAC | no distractors | 5 / 5 | {by_hand:.2f} |" in text
-    assert "| SAC | 32 dims | 5 / 5 | 1.00 | [1.00, 1.00] |" in text
+    assert (
+        "| SAC | 32 dims | 5 / 5 | 1.00 | [1.00, 1.00] | point interval: every DeePS run " in text
+    )
+    # a cell of one run has no interval, and the intro says cells under 5 runs are a first look
+    assert (
+        "| DeePS, model only | 1000 | 750 | 1/1 | 250 (one run each: no interval) | 25% |" in text
+    )
+    assert (
+        "| DeePS, model only | no distractors | 1 | 1000 (one run: no interval) (mean) | " in text
+    )
+    assert "a cell with fewer runs (the `runs` columns) is a first look" in text
+    assert "| DeePS, model only | 32 dims | 5 / 1 | 1.00 | [1.00, 1.00] | point interval" in text
     assert "| DBC | 32 dims |" not in text

@@ -1,6 +1,7 @@
 """The committed tables are what results/README.md's commands make of the committed summaries
-alone: each `benchmark.py report` (bench/report.py) and `diagnostics` command it lists, run on a copy of
-results/summaries, writes the committed .md byte for byte (the plots are not compared)."""
+alone: each `benchmark.py report` and `diagnostics` command it lists, run through the command
+line on a copy of results/summaries, writes the committed .md byte for byte (the plots are not
+compared)."""
 
 import re
 import shutil
@@ -8,8 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bench.diagnostics import write_diagnostics_report
-from bench.report import write_report
+from bench import cli
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "results"
@@ -38,9 +38,10 @@ def test_a_committed_table_regenerates_from_the_committed_summaries(
     # saves beside a summary lands in the repository.
     shutil.copytree(ROOT / root, tmp_path / root)
     monkeypatch.chdir(tmp_path)
-    write = write_diagnostics_report if kind == "diagnostics" else write_report
-    out = write(experiment, root, "out")
-    committed = RESULTS / out.name
+    assert cli.main([kind, "--experiment", experiment, "--root", root, "--out-dir", "out"]) == 0
+    name = f"{experiment}-metric.md" if kind == "diagnostics" else f"{experiment}.md"
+    out = tmp_path / "out" / name
+    committed = RESULTS / name
     assert out.read_text() == committed.read_text(), (
         f"{committed.relative_to(ROOT)} is not what `python benchmark.py {kind} --experiment "
         f"{experiment} --root {root}` makes of the committed summaries: rerun it and commit"

@@ -24,6 +24,7 @@ from typing import Optional
 
 from bench.experiments import METHODS, PROJECT_DIR, Job
 from bench.local import run_job
+from bench.options import CheckOptions
 from bench.runs import load_runs, read_summary
 
 CHECK_SEED = 1
@@ -91,6 +92,13 @@ def table_pairs(experiment: str, runs: list[dict]) -> list[Pair]:
         )  # fmt: skip
         for (commit, method), noises in sorted(found.items())
     ]
+
+
+def made_at(pairs: list[Pair], commits: list[str]) -> list[Pair]:
+    """The pairs made at one of `commits` (prefixes of the commit hash); all when none given."""
+    if not commits:
+        return pairs
+    return [p for p in pairs if any(p.commit.startswith(c[:12]) for c in commits)]
 
 
 def differences(a: dict, b: dict, where: str = "") -> list[str]:
@@ -242,14 +250,23 @@ def format_check(outcomes: list[dict], command: str) -> str:
 
 
 def commit_check(
-    experiments: list[str], root: str, out: Path, work_dir: Optional[str] = None
+    experiments: list[str],
+    root: str,
+    out: Path,
+    work_dir: Optional[str] = None,
+    commits: Optional[list[str]] = None,
 ) -> list[dict]:
-    """Checks the commits of the experiments' runs under `root` and writes the page `out`
-    (and its outcomes as JSON beside it)."""
+    """Checks the commits of the experiments' runs under `root` (only those made at `commits`,
+    given as prefixes, when given) and writes the page `out` (and its outcomes as JSON beside
+    it)."""
     pairs = [p for e in experiments for p in table_pairs(e, load_runs(e, root))]
-    command = shlex.join(
-        ["python", "benchmark.py", "check", "--experiments", *experiments, "--root", root]
-    )
+    pairs = made_at(pairs, commits or [])
+    command = ["python", "benchmark.py", "check", "--experiments", *experiments, "--root", root]
+    if commits:
+        command += ["--commits", *commits]
+    if str(out) != CheckOptions.out:
+        command += ["--out", str(out)]
+    command = shlex.join(command)
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         outcomes = check_pairs(pairs, Path(tmp))
         for tree in (Path(tmp) / "code").glob("*"):

@@ -90,7 +90,13 @@ def main(argv: Optional[list[str]] = None) -> int:
         write_report(cmd.experiment, cmd.root, cmd.out_dir, cmd.total_timesteps)
         return 0
     if isinstance(cmd, CheckOptions):
-        outcomes = commit_check(list(cmd.experiments), cmd.root, Path(cmd.out), cmd.work_dir)
+        short = [c for c in cmd.commits if len(c) < 7]
+        if short:
+            print(f"error: --commits needs 7 hex digits or more, got {short}", file=sys.stderr)
+            return 2
+        outcomes = commit_check(
+            list(cmd.experiments), cmd.root, Path(cmd.out), cmd.work_dir, list(cmd.commits)
+        )
         differ = [o for o in outcomes if not agrees(o)]
         print(f"{len(outcomes)} (commit, method) pairs, {len(differ)} not identical; {cmd.out}")
         return 1 if differ else 0

@@ -103,8 +103,11 @@ class CheckOptions:
         "crossing",
         "noise-frontier",
         "randomized-frontier",
+        "mujoco-distractors",
     )
     """the experiments whose runs' commits are checked (default: those with a results page)"""
+    commits: Annotated[tuple[str, ...], _hint("COMMIT", "every commit of the runs")] = ()
+    """only the runs made at these commits (a prefix of at least 7 hex digits each)"""
     root: str = "results/summaries"
     """where the run folders are"""
     out: str = "results/commit-check.md"

@@ -168,10 +168,32 @@ def test_the_check_command_fails_when_a_commit_computes_differently(results, cod
 
     calls = []
 
-    def fake_check(experiments, root, out, work_dir):
-        calls.append((experiments, root, str(out)))
+    def fake_check(experiments, root, out, work_dir, commits):
+        calls.append((experiments, root, str(out), commits))
         return [{"result": r} for r in results]
 
     monkeypatch.setattr(cli, "commit_check", fake_check)
     assert cli.main(["check", "--experiments", "crossing", "--root", "r"]) == code
-    assert calls == [(["crossing"], "r", "results/commit-check.md")]
+    assert calls == [(["crossing"], "r", "results/commit-check.md", [])]
+    argv = ["check", "--commits", "0c7d3fe", "--out", "results/commit-check-0c7d3fe.md"]
+    assert cli.main(argv) == code
+    assert calls[-1][2:] == ("results/commit-check-0c7d3fe.md", ["0c7d3fe"])
+    assert "mujoco-distractors" in calls[-1][0]  # every experiment with a results page
+
+
+def test_the_check_refuses_a_commit_prefix_too_short_to_name_one_commit(capsys):
+    from bench import cli
+
+    assert cli.main(["check", "--commits", "0c7d"]) == 2
+    assert "--commits needs 7 hex digits or more, got ['0c7d']" in capsys.readouterr().err
+
+
+def test_only_the_pairs_made_at_the_given_commits_are_checked():
+    pairs = [
+        Pair("sparse-cartpole", "0c7d3fe27f59", "deeps-none", 1.0, 1),
+        Pair("sparse-cartpole", "af0d3bcde52a", "deeps-none", 1.0, 4),
+        Pair("mujoco-distractors", "0c7d3fe27f59", "sac-halfcheetah", 1.0, 1),
+    ]
+    assert check.made_at(pairs, []) == pairs
+    assert check.made_at(pairs, ["0c7d3fe"]) == [pairs[0], pairs[2]]
+    assert check.made_at(pairs, ["af0d3bcde52a1234", "1234567"]) == [pairs[1]]

@@ -92,7 +92,7 @@ def format_iqm(runs: list[dict], task: str) -> str:
                 iqms, means = stats.iqm_and_mean([scores])
                 iqm = format_interval(*iqms[:, 0], digits=0)
                 mean = format_interval(*means[:, 0], digits=0)
-            if len(scores) < stats.MIN_RUNS_FOR_IQM:
+            if 1 < len(scores) < stats.MIN_RUNS_FOR_IQM:
                 iqm += " (mean)"
             lines.append(f"| {LABELS[base]} | {name} | {len(scores)} | {iqm} | {mean} |")
     return "\n".join(lines)

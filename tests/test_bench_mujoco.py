@@ -128,9 +128,7 @@ def test_the_report_per_task_and_setting_on_known_scores(tmp_path):
     assert (
         "| DeePS, model only | 1000 | 750 | 1/1 | 250 (one run each: no interval) | 25% |" in text
     )
-    assert (
-        "| DeePS, model only | no distractors | 1 | 1000 (one run: no interval) (mean) | " in text
-    )
+    assert "| DeePS, model only | no distractors | 1 | 1000 (one run: no interval) | " in text
     assert "a cell with fewer runs (the `runs` columns) is a first look" in text
     assert "| DeePS, model only | 32 dims | 5 / 1 | 1.00 | [1.00, 1.00] | point interval" in text
     assert "| DBC | 32 dims |" not in text

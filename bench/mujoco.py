@@ -183,7 +183,7 @@ def write_mujoco_report(root: str = "bench_runs", out_dir: str = "results") -> P
     for task in tasks:
         sections += [
             f"## {MUJOCO_TASKS[task][1]}",
-            "Mean (std) over seeds, and the drop from no distractors to 32 dimensions "
+            "Mean (sample std, ddof = 1) over seeds, and the drop from no distractors to 32 dimensions "
             "(difference of the means with its 95% interval; as a share of the mean without):",
             format_scores(runs, task),
             f"IQM and mean (an IQM of fewer than {stats.MIN_RUNS_FOR_IQM} runs is the mean, "

@@ -151,11 +151,8 @@ def agrees(outcome: dict) -> bool:
 
 def same_source(commit: str, head: str, script: str, repo: Path = PROJECT_DIR) -> bool:
     """Whether the script and envs.py are byte for byte the same at the two commits."""
-    paths = [script, *COMPUTING_FILES]
-    return (
-        subprocess.run(["git", "diff", "--quiet", commit, head, "--", *paths], cwd=repo).returncode
-        == 0
-    )
+    diff = ["git", "diff", "--quiet", commit, head, "--", script, *COMPUTING_FILES]
+    return subprocess.run(diff, cwd=repo).returncode == 0
 
 
 def run_short(job: Job, cwd: Path) -> tuple[Optional[dict], str]:

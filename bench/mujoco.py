@@ -56,19 +56,18 @@ def format_scores(runs: list[dict], task: str) -> str:
         if not len(clean) and not len(noisy):
             continue
         drop, share = "–", "–"
-        if len(clean) == 1 and len(noisy) == 1:
+        if len(clean) and len(noisy):
             point = clean.mean() - noisy.mean()
-            drop = f"{point:.0f} (one run each: no interval)"
-            share = f"{100 * point / abs(clean.mean()):.0f}%" if clean.mean() else "–"
-        elif len(clean) and len(noisy):
-
-            def difference(a, b):
-                return np.array([a.mean() - b.mean()])
-
-            point, low, high = (
-                v[0] for v in stats.stratified_bootstrap([clean, noisy], difference)
-            )
-            drop = format_interval(point, low, high, digits=0)
+            if len(clean) == len(noisy) == 1:
+                drop = f"{point:.0f} (one run each: no interval)"
+            else:
+                _, low, high = (
+                    v[0]
+                    for v in stats.stratified_bootstrap(
+                        [clean, noisy], lambda a, b: np.array([a.mean() - b.mean()])
+                    )
+                )
+                drop = format_interval(point, low, high, digits=0)
             share = f"{100 * point / abs(clean.mean()):.0f}%" if clean.mean() else "–"
         lines.append(
             f"| {LABELS[base]} | {mean_std(clean)} | {mean_std(noisy)} | {len(clean)}/{len(noisy)} "
@@ -183,8 +182,9 @@ def write_mujoco_report(root: str = "bench_runs", out_dir: str = "results") -> P
     for task in tasks:
         sections += [
             f"## {MUJOCO_TASKS[task][1]}",
-            "Mean (sample std, ddof = 1) over seeds, and the drop from no distractors to 32 dimensions "
-            "(difference of the means with its 95% interval; as a share of the mean without):",
+            "Mean (sample std, ddof = 1) over seeds, and the drop from no distractors to 32 "
+            "dimensions (difference of the means with its 95% interval; as a share of the mean "
+            "without):",
             format_scores(runs, task),
             f"IQM and mean (an IQM of fewer than {stats.MIN_RUNS_FOR_IQM} runs is the mean, "
             "marked (mean)):",

@@ -121,6 +121,10 @@ def test_the_report_per_task_and_setting_on_known_scores(tmp_path):
     # probability of improvement, in the same setting only
     by_hand = hand_probability_of_improvement([np.array(deeps)], [np.array(sac)])
     assert f"| SAC | no distractors | 5 / 5 | {by_hand:.2f} |" in text
+    interleaved = next(
+        line for line in text.splitlines() if line.startswith("| SAC | no distractors | 5 / 5")
+    )
+    assert interleaved.endswith("|  |")  # an interval that is not a point needs no note
     assert (
         "| SAC | 32 dims | 5 / 5 | 1.00 | [1.00, 1.00] | point interval: every DeePS run " in text
     )

@@ -232,8 +232,9 @@ def measure_claim(claim: Claim, runs: list[dict], score: str = "final") -> dict:
         )
         if equivalent(value, margin, low90, high90):
             verdict = "consistent with the paper's value"
+        digits = 3 if abs(value) < 10 else 1  # as the effect column: returns of 0-1 or 0-200
         verdict += (
-            f" (90% interval [{low90:.3g}, {high90:.3g}] "
+            f" (90% interval [{low90:.{digits}f}, {high90:.{digits}f}] "
             f"{'within' if equivalent(value, margin, low90, high90) else 'not within'} "
             f"{value:g} ± {margin:g})"
         )

@@ -4,6 +4,7 @@ verdict on synthetic runs whose answer is known."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -152,7 +153,10 @@ def test_never_optimal_fails_when_one_noise_level_is_optimal():
 def test_a_claimed_value_is_consistent_only_by_the_equivalence_test(center, spread, expected):
     claim = claim_named("crossing", "DeePS 0.403")
     runs = cell("deeps", None, around(center, runs=8, spread=spread), "final_test_return")
-    assert measure_claim(claim, runs)["verdict"].startswith(expected)
+    verdict = measure_claim(claim, runs)["verdict"]
+    assert verdict.startswith(expected)
+    # the 90% interval in the effect column's digits (3 on the crossing), not 0.38 beside 0.243
+    assert re.search(r"\(90% interval \[-?\d\.\d{3}, -?\d\.\d{3}\] ", verdict), verdict
 
 
 def test_the_equivalence_test_is_two_one_sided_tests_at_the_margin():

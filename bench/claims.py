@@ -164,6 +164,11 @@ def equivalence_margin(metric: str) -> float:
     return EQUIVALENCE_MARGIN * (1.0 if metric != "final_eval_return" else CARTPOLE_MAX_RETURN)
 
 
+def effect_digits(metric: str) -> int:
+    """Decimals of an effect in the metric's units: cart-pole returns (0-200) 1, the rest 3."""
+    return 1 if metric == "final_eval_return" else 3
+
+
 def equivalent(value: float, margin: float, low90: float, high90: float) -> bool:
     """TOST at 5%: the effect differs from `value` by less than `margin` when its 90% interval
     lies within value +- margin."""
@@ -232,7 +237,7 @@ def measure_claim(claim: Claim, runs: list[dict], score: str = "final") -> dict:
         )
         if equivalent(value, margin, low90, high90):
             verdict = "consistent with the paper's value"
-        digits = 3 if abs(value) < 10 else 1  # as the effect column: returns of 0-1 or 0-200
+        digits = effect_digits(claim.metric)
         verdict += (
             f" (90% interval [{low90:.{digits}f}, {high90:.{digits}f}] "
             f"{'within' if equivalent(value, margin, low90, high90) else 'not within'} "
@@ -271,8 +276,8 @@ def format_verdicts(experiment: str, runs: list[dict]) -> str:
         "| effect | 95% CI | verdict | the three scores |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    digits = 3 if experiment == "crossing" else 1
     for claim in CLAIMS[experiment]:
+        digits = effect_digits(claim.metric)
         results = {score: measure_claim(claim, runs, score) for score in SCORES}
         kinds = {verdict_kind(r["verdict"]) for r in results.values()} - {"not applicable"}
         agree = "agree" if len(kinds) == 1 else "disagree"

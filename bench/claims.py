@@ -235,12 +235,13 @@ def measure_claim(claim: Claim, runs: list[dict], score: str = "final") -> dict:
         _, low90, high90 = (
             float(v[0]) for v in stratified_bootstrap(cells, statistic, confidence=TOST_CONFIDENCE)
         )
-        if equivalent(value, margin, low90, high90):
+        within = equivalent(value, margin, low90, high90)
+        if within:
             verdict = "consistent with the paper's value"
         digits = effect_digits(claim.metric)
         verdict += (
             f" (90% interval [{low90:.{digits}f}, {high90:.{digits}f}] "
-            f"{'within' if equivalent(value, margin, low90, high90) else 'not within'} "
+            f"{'within' if within else 'not within'} "
             f"{value:g} ± {margin:g})"
         )
     baselines = cells[len(settings) :]

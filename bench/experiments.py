@@ -45,6 +45,17 @@ STANDARD_SAC = (
     "--no-initial-burst --buffer-size 1000000 --tau 0.005 --target-network-frequency 1 "
     "--log-std-min -5"
 )
+# Each of STANDARD_SAC's values that differs from the scripts' defaults, alone beside ALPHA1:
+# (method suffix, label, flags). --q-lr and --tau are the defaults; the 1M buffer holds the
+# whole 50,000-step run, as the default 50,000 does.
+STANDARD_ONE_AT_A_TIME = (
+    ("batch256", "batch 256", f"{ALPHA1} --batch-size 256"),
+    ("policy-lr3e-4", "actor lr 3e-4", f"{ALPHA1} --policy-lr 3e-4"),
+    ("starts5000", "5,000 random steps", f"{ALPHA1} --learning-starts 5000"),
+    ("no-burst", "no initial burst", f"{ALPHA1} --no-initial-burst"),
+    ("targets1", "targets every step", f"{ALPHA1} --target-network-frequency 1"),
+    ("log-std-min-5", "log σ ≥ −5", f"{ALPHA1} --log-std-min -5"),
+)
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -133,6 +144,12 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
             "deeps_sac.py",
             f"{STANDARD_SAC} --noise-dims 32",
         ),
+        # SAC at alpha_0 = 1 with one of a standard SAC's values at a time (sigma = 2): which
+        # of them keeps sac-standard from collapsing where sac-alpha1 does
+        **{
+            f"sac-alpha1-{name}": (f"SAC, α₀ = 1, {label}", "sac_continuous_cartpole.py", flags)
+            for name, label, flags in STANDARD_ONE_AT_A_TIME
+        },
     },
 }
 # The randomized-reward task of randomized-cartpole on noise-frontier's axis: where SAC, DBC and
@@ -179,6 +196,7 @@ METHOD_NOISE_LEVELS = {
 # the standard-values arms where SAC at alpha_0 = 1 collapses: sigma = 2 and 4
 METHOD_NOISE_LEVELS["noise-frontier"].update(
     {"sac-standard": (2.0, 4.0), "deeps-standard": (2.0, 4.0)}
+    | {f"sac-alpha1-{name}": (2.0,) for name, _, _ in STANDARD_ONE_AT_A_TIME}
 )
 DEFAULT_NOISE_LEVELS = {experiment: FRONTIER_NOISE_LEVELS for experiment in FRONTIER_EXPERIMENTS}
 # The distractors are N(0, 1); the methods without them append none (--noise-dims 0).

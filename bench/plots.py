@@ -36,6 +36,13 @@ VARIANT_STYLES = {  # variant -> (matplotlib linestyle, its name in a caption)
     "-standard": ((0, (3, 3)), "evenly dashed"),
     "-standard-32d": ((0, (1, 2)), "loosely dotted"),
     "-model-only-alpha1": ((0, (5, 2, 1, 2)), "loose dash-dotted"),
+    # sac-alpha1 with one standard value at a time (noise-frontier, sigma = 2)
+    "-alpha1-batch256": ((0, (10, 3)), "very long dashed"),
+    "-alpha1-policy-lr3e-4": ((0, (1, 3)), "sparsely dotted"),
+    "-alpha1-starts5000": ((0, (10, 2, 2, 2)), "very long dash-dotted"),
+    "-alpha1-no-burst": ((0, (2, 1)), "densely dashed"),
+    "-alpha1-targets1": ((0, (6, 2, 1, 2, 1, 2)), "long dash-dot-dotted"),
+    "-alpha1-log-std-min-5": ((0, (4, 4, 1, 4)), "sparse dash-dotted"),
 }
 EXTRA_STYLES = [((0, (7, 1)), "long dashes"), ((0, (2, 4)), "sparse dashes")]
 BAND = "shaded: 95% Student-t interval of that mean"

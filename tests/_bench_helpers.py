@@ -157,6 +157,22 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
             (*STANDARD, "--noise-dims", "32"),
             {**STANDARD_ATTRS, "noise_dims": 32},
         ),
+        # alpha_0 = 1 and one standard value at a time
+        **{
+            f"sac-alpha1-{name}": (
+                "sac_continuous_cartpole.py",
+                ("--init-alpha", "1.0", *flags),
+                {"init_alpha": 1.0, **attrs},
+            )
+            for name, flags, attrs in (
+                ("batch256", ("--batch-size", "256"), {"batch_size": 256}),
+                ("policy-lr3e-4", ("--policy-lr", "3e-4"), {"policy_lr": 3e-4}),
+                ("starts5000", ("--learning-starts", "5000"), {"learning_starts": 5000}),
+                ("no-burst", ("--no-initial-burst",), {"initial_burst": False}),
+                ("targets1", ("--target-network-frequency", "1"), {"target_network_frequency": 1}),
+                ("log-std-min-5", ("--log-std-min", "-5"), {"log_std_min": -5.0}),
+            )
+        },
     },
     "randomized-frontier": {
         "sac": ("sac_continuous_cartpole.py", tuple(RANDOMIZED), RANDOMIZED_ATTRS),
@@ -222,6 +238,11 @@ ONLY_AT = {
         + ("sac-standard-32d", "deeps-standard-32d")
     },
     **{("noise-frontier", m): (2.0, 4.0) for m in ("sac-standard", "deeps-standard")},
+    **{
+        ("noise-frontier", f"sac-alpha1-{name}"): (2.0,)
+        for name in ("batch256", "policy-lr3e-4", "starts5000", "no-burst", "targets1")
+        + ("log-std-min-5",)
+    },
     **{("randomized-frontier", m): (1.0,) for m in ("sac-32d", "dbc-32d", "deeps-32d")},
 }
 

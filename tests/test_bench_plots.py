@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import plots
+from bench import experiments, mujoco, plots
 
 
 def test_plot_keeps_one_color_per_method_across_panels(monkeypatch, tmp_path):
@@ -72,6 +72,23 @@ def test_one_colour_per_family_and_one_line_style_per_variant(monkeypatch, tmp_p
     caption = plots.style_caption("noise-frontier", methods)
     assert caption.startswith("Colour: the method family (SAC blue, DeePS green); line style:")
     assert "dashed: α₀ = 1" in caption and "dash-dotted: α₀ = 1, 32 dims" in caption
+
+
+def test_no_two_methods_of_a_family_share_a_line_style_on_any_page():
+    """On every page's figures (all of an experiment's methods; MuJoCo's pages style its four
+    base methods, one panel per task and setting) each method of a family has a style of its
+    own, and each style its own name in the caption."""
+    pages = {e: list(table) for e, table in experiments.METHODS.items()}
+    pages["mujoco-distractors"] = list(mujoco.BASES)
+    for experiment, methods in pages.items():
+        styles = plots._styles(methods)
+        pairs = {(plots.family(m), str(s["linestyle"])) for m, s in styles.items()}
+        assert len(pairs) == len(methods), experiment
+        names = {(plots.family(m), s["style name"]) for m, s in styles.items()}
+        assert len(names) == len(methods), experiment
+    assert len({str(style) for style, _ in plots.VARIANT_STYLES.values()}) == len(
+        plots.VARIANT_STYLES
+    )
 
 
 def test_a_profile_per_setting_where_the_methods_cover_different_settings():

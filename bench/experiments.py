@@ -56,6 +56,10 @@ STANDARD_ONE_AT_A_TIME = (
     ("targets1", "targets every step", f"{ALPHA1} --target-network-frequency 1"),
     ("log-std-min-5", "log σ ≥ −5", f"{ALPHA1} --log-std-min -5"),
 )
+# Their methods on noise-frontier, which the report plots in a figure of their own (at sigma = 2,
+# beside sac-alpha1 and sac-standard) so that the main curves stay readable.
+ONE_VALUE_METHODS = tuple(f"sac-alpha1-{name}" for name, _, _ in STANDARD_ONE_AT_A_TIME)
+ONE_VALUE_BESIDE = ("sac-alpha1", "sac-standard")
 RANDOMIZED_FLAGS = (
     "--sparsity 1.0 --randomize-rewards --hidden-dim 128 --batch-size 1024 --lr-decay 0.99"
 )
@@ -147,8 +151,8 @@ METHODS: dict[str, dict[str, tuple[str, str, str]]] = {
         # SAC at alpha_0 = 1 with one of a standard SAC's values at a time (sigma = 2): which
         # of them keeps sac-standard from collapsing where sac-alpha1 does
         **{
-            f"sac-alpha1-{name}": (f"SAC, α₀ = 1, {label}", "sac_continuous_cartpole.py", flags)
-            for name, label, flags in STANDARD_ONE_AT_A_TIME
+            method: (f"SAC, α₀ = 1, {label}", "sac_continuous_cartpole.py", flags)
+            for method, (_, label, flags) in zip(ONE_VALUE_METHODS, STANDARD_ONE_AT_A_TIME)
         },
     },
 }
@@ -196,7 +200,7 @@ METHOD_NOISE_LEVELS = {
 # the standard-values arms where SAC at alpha_0 = 1 collapses: sigma = 2 and 4
 METHOD_NOISE_LEVELS["noise-frontier"].update(
     {"sac-standard": (2.0, 4.0), "deeps-standard": (2.0, 4.0)}
-    | {f"sac-alpha1-{name}": (2.0,) for name, _, _ in STANDARD_ONE_AT_A_TIME}
+    | {method: (2.0,) for method in ONE_VALUE_METHODS}
 )
 DEFAULT_NOISE_LEVELS = {experiment: FRONTIER_NOISE_LEVELS for experiment in FRONTIER_EXPERIMENTS}
 # The distractors are N(0, 1); the methods without them append none (--noise-dims 0).

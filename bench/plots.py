@@ -247,7 +247,9 @@ def plot_curves(experiment: str, runs: list[dict], out_png: Path):
     panels = [(f"sigma = {n}", n, metric_columns(experiment)[0][2]) for n in noises]
     if not noises:
         panels = [(label, None, tag) for label, _, tag in metric_columns(experiment)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    # at least two panels wide: the legend's four columns fit under one panel
+    width = 4.2 * max(len(panels), 2)
+    fig, axes = plt.subplots(1, len(panels), figsize=(width, 3.6), squeeze=False)
     styles = method_styles(
         experiment, [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
     )

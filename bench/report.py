@@ -15,7 +15,14 @@ from bench.claims import (
     OPTIMAL_RETURN,
     format_verdicts,
 )
-from bench.experiments import FRONTIER_EXPERIMENTS, METHODS, PAPER_RESULTS, SHARED_POINTS
+from bench.experiments import (
+    FRONTIER_EXPERIMENTS,
+    METHODS,
+    ONE_VALUE_BESIDE,
+    ONE_VALUE_METHODS,
+    PAPER_RESULTS,
+    SHARED_POINTS,
+)
 from bench.plots import plot_curves, plot_frontier, plot_profile, profile_panels, style_caption
 from bench.runs import known_code, load_runs
 from bench.scores import SCORE_NAMES
@@ -137,6 +144,25 @@ def claims_text(experiment: str) -> str:
     )
 
 
+def one_value_figure(
+    experiment: str, runs: list[dict], one_value: list[dict], out_png: Path
+) -> list[str]:
+    """The curves of SAC at alpha_0 = 1 with one standard value at a time, beside sac-alpha1 and
+    sac-standard at the same noise levels, in a figure of their own (twelve lines in one panel of
+    the main figure hide one another); its markdown, or none without such runs."""
+    if not one_value:
+        return []
+    noises = {r["noise"] for r in one_value}
+    shown = [r for r in runs if r["method"] in ONE_VALUE_BESIDE and r["noise"] in noises]
+    plot_curves(experiment, shown + one_value, out_png)
+    return [
+        f"![one value at a time]({out_png.name})",
+        "SAC at α₀ = 1 with one of a standard SAC's values at a time, beside SAC at α₀ = 1 and "
+        "at all of them (standard values), at the same noise level. "
+        + curves_caption(experiment, shown + one_value),
+    ]
+
+
 def curves_caption(experiment: str, runs: list[dict]) -> str:
     """What the curves' figure shows, in words."""
     methods = [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)]
@@ -202,10 +228,16 @@ def write_report(
         )
         print(f"wrote {out_md} (no run with a recorded code version)")
         return out_md
-    plot_curves(experiment, runs, out_png)
+    # SAC with one standard value at a time gets a figure of its own (see one_value_figure)
+    one_value = [r for r in runs if r["method"] in ONE_VALUE_METHODS]
+    main_runs = [r for r in runs if r["method"] not in ONE_VALUE_METHODS]
+    out_one_value = out_png.with_name(f"{experiment}-one-value.png")
+    out_one_value.unlink(missing_ok=True)
+    plot_curves(experiment, main_runs, out_png)
     plot_profile(experiment, runs, out_profile)
     if experiment in FRONTIER_EXPERIMENTS:
-        plot_frontier(experiment, runs, out_png.with_name(f"{experiment}-frontier.png"))
+        plot_frontier(experiment, main_runs, out_png.with_name(f"{experiment}-frontier.png"))
+    one_value_section = one_value_figure(experiment, runs, one_value, out_one_value)
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -235,8 +267,14 @@ def write_report(
             left_out,
             diverged_note,
             f"![curves]({out_png.name})",
-            curves_caption(experiment, runs),
+            curves_caption(experiment, main_runs)
+            + (
+                " The runs of one standard value at a time are in the next figure."
+                if one_value
+                else ""
+            ),
         ]
+        + one_value_section
         + (
             [
                 f"![frontier]({experiment}-frontier.png)",
@@ -245,7 +283,7 @@ def write_report(
                 "each seed's final return (dots); squares are the runs with 32 noise dimensions. "
                 + style_caption(
                     experiment,
-                    [m for m in METHODS[experiment] if any(r["method"] == m for r in runs)],
+                    [m for m in METHODS[experiment] if any(r["method"] == m for r in main_runs)],
                 ),
             ]
             if experiment in FRONTIER_EXPERIMENTS

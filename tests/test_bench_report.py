@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,6 +227,49 @@ def test_noise_frontier_report_plots_return_against_noise(tmp_path):
     assert table_row(text, "SAC, α₀ = 1")[1:4] == ["**200.0 (0.0)**", "**10.0 (0.0)**", "1"]
     assert table_row(text, "DeePS, 32 dims")[1:3] == ["150.0 (0.0)", "–"]
     assert (tmp_path / "noise-frontier-frontier.png").stat().st_size > 5_000
+
+
+def test_one_standard_value_at_a_time_has_a_figure_of_its_own(tmp_path, monkeypatch):
+    """The main curves leave the sac-alpha1-<value> runs out; their figure shows them beside
+    sac-alpha1 and sac-standard at their noise level only; without them there is no such figure
+    (and an earlier one is removed)."""
+    finals = {
+        ("sac-alpha1", 1.0): 200.0,
+        ("sac-alpha1", 2.0): 9.0,
+        ("sac-standard", 2.0): 200.0,
+        ("sac-standard", 4.0): 190.0,
+        ("deeps-alpha1", 2.0): 200.0,
+        ("sac-alpha1-batch256", 2.0): 110.0,
+    }
+    root = tmp_path / "bench"
+    write_curves(
+        root, {("noise-frontier", m, n, 1): [[1000, final]] for (m, n), final in finals.items()}
+    )
+    drawn = {}
+    original = report.plot_curves
+
+    def recording(experiment, runs, out_png):
+        drawn[Path(out_png).name] = sorted({(r["method"], r["noise"]) for r in runs})
+        return original(experiment, runs, out_png)
+
+    monkeypatch.setattr(report, "plot_curves", recording)
+    text = report.write_report("noise-frontier", root=str(root), out_dir=str(tmp_path)).read_text()
+    assert ("sac-alpha1-batch256", 2.0) not in drawn["noise-frontier.png"]
+    assert len(drawn["noise-frontier.png"]) == 5
+    assert drawn["noise-frontier-one-value.png"] == [
+        ("sac-alpha1", 2.0),
+        ("sac-alpha1-batch256", 2.0),
+        ("sac-standard", 2.0),
+    ]
+    assert "![one value at a time](noise-frontier-one-value.png)" in text
+    assert (tmp_path / "noise-frontier-one-value.png").stat().st_size > 5_000
+    assert table_row(text, "SAC, α₀ = 1, batch 256")[2] == "110.0 (0.0)"  # still in the tables
+    frontier_caption = text[text.index("![frontier]") :].split("\n\n")[1]
+    assert "batch 256" not in frontier_caption
+    shutil.rmtree(root / "noise-frontier" / "sac-alpha1-batch256__noise2.0__seed1")
+    text = report.write_report("noise-frontier", root=str(root), out_dir=str(tmp_path)).read_text()
+    assert "one value at a time" not in text
+    assert not (tmp_path / "noise-frontier-one-value.png").exists()
 
 
 def test_report_leaves_out_runs_without_a_code_version(tmp_path):

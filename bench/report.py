@@ -144,12 +144,12 @@ def claims_text(experiment: str) -> str:
     )
 
 
-def one_value_figure(
-    experiment: str, runs: list[dict], one_value: list[dict], out_png: Path
-) -> list[str]:
+def one_value_figure(experiment: str, runs: list[dict], out_png: Path) -> list[str]:
     """The curves of SAC at alpha_0 = 1 with one standard value at a time, beside sac-alpha1 and
     sac-standard at the same noise levels, in a figure of their own (twelve lines in one panel of
-    the main figure hide one another); its markdown, or none without such runs."""
+    the main figure hide one another); its markdown, or none (and no figure) without such runs."""
+    out_png.unlink(missing_ok=True)
+    one_value = [r for r in runs if r["method"] in ONE_VALUE_METHODS]
     if not one_value:
         return []
     noises = {r["noise"] for r in one_value}
@@ -229,15 +229,14 @@ def write_report(
         print(f"wrote {out_md} (no run with a recorded code version)")
         return out_md
     # SAC with one standard value at a time gets a figure of its own (see one_value_figure)
-    one_value = [r for r in runs if r["method"] in ONE_VALUE_METHODS]
     main_runs = [r for r in runs if r["method"] not in ONE_VALUE_METHODS]
-    out_one_value = out_png.with_name(f"{experiment}-one-value.png")
-    out_one_value.unlink(missing_ok=True)
     plot_curves(experiment, main_runs, out_png)
     plot_profile(experiment, runs, out_profile)
     if experiment in FRONTIER_EXPERIMENTS:
         plot_frontier(experiment, main_runs, out_png.with_name(f"{experiment}-frontier.png"))
-    one_value_section = one_value_figure(experiment, runs, one_value, out_one_value)
+    one_value_section = one_value_figure(
+        experiment, runs, out_png.with_name(f"{experiment}-one-value.png")
+    )
     steps = sorted({r["summary"]["args"]["total_timesteps"] for r in runs})
     text = "\n\n".join(
         [
@@ -270,7 +269,7 @@ def write_report(
             curves_caption(experiment, main_runs)
             + (
                 " The runs of one standard value at a time are in the next figure."
-                if one_value
+                if one_value_section
                 else ""
             ),
         ]

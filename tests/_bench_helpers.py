@@ -44,6 +44,17 @@ STANDARD_ATTRS = {
 }
 
 
+# sac-alpha1 with one of the standard values: method suffix -> (flags, attributes of the Args)
+ONE_VALUE = {
+    "batch256": (("--batch-size", "256"), {"batch_size": 256}),
+    "policy-lr3e-4": (("--policy-lr", "3e-4"), {"policy_lr": 3e-4}),
+    "starts5000": (("--learning-starts", "5000"), {"learning_starts": 5000}),
+    "no-burst": (("--no-initial-burst",), {"initial_burst": False}),
+    "targets1": (("--target-network-frequency", "1"), {"target_network_frequency": 1}),
+    "log-std-min-5": (("--log-std-min", "-5"), {"log_std_min": -5.0}),
+}
+
+
 IR, NO_IR = {"intrinsic_reward": True}, {"intrinsic_reward": False}
 
 
@@ -164,14 +175,7 @@ GRIDS: dict[str, dict[str, tuple[str, tuple[str, ...], dict]]] = {
                 ("--init-alpha", "1.0", *flags),
                 {"init_alpha": 1.0, **attrs},
             )
-            for name, flags, attrs in (
-                ("batch256", ("--batch-size", "256"), {"batch_size": 256}),
-                ("policy-lr3e-4", ("--policy-lr", "3e-4"), {"policy_lr": 3e-4}),
-                ("starts5000", ("--learning-starts", "5000"), {"learning_starts": 5000}),
-                ("no-burst", ("--no-initial-burst",), {"initial_burst": False}),
-                ("targets1", ("--target-network-frequency", "1"), {"target_network_frequency": 1}),
-                ("log-std-min-5", ("--log-std-min", "-5"), {"log_std_min": -5.0}),
-            )
+            for name, (flags, attrs) in ONE_VALUE.items()
         },
     },
     "randomized-frontier": {
@@ -238,11 +242,7 @@ ONLY_AT = {
         + ("sac-standard-32d", "deeps-standard-32d")
     },
     **{("noise-frontier", m): (2.0, 4.0) for m in ("sac-standard", "deeps-standard")},
-    **{
-        ("noise-frontier", f"sac-alpha1-{name}"): (2.0,)
-        for name in ("batch256", "policy-lr3e-4", "starts5000", "no-burst", "targets1")
-        + ("log-std-min-5",)
-    },
+    **{("noise-frontier", f"sac-alpha1-{name}"): (2.0,) for name in ONE_VALUE},
     **{("randomized-frontier", m): (1.0,) for m in ("sac-32d", "dbc-32d", "deeps-32d")},
 }
 

@@ -109,6 +109,7 @@ def diagnostics_cells(experiment: str, runs: list[dict]) -> list[tuple[str, list
 
 
 DIAGNOSTICS_COLUMNS = 4  # cells per row of the diagnostics plot
+DIAGNOSTICS_DPI = 90
 
 
 def diagnostics_figure(experiment: str, runs: list[dict], curves: Optional[dict] = None):
@@ -157,13 +158,22 @@ def diagnostics_figure(experiment: str, runs: list[dict], curves: Optional[dict]
 def plot_diagnostics(
     experiment: str, runs: list[dict], out_png: Path, curves: Optional[dict] = None
 ) -> None:
-    """diagnostics_figure saved to out_png."""
+    """diagnostics_figure saved to out_png as a 256-colour palette PNG: the figure is rewritten
+    with every committed run, and its antialiased lines make a full-colour PNG of the sparse
+    cart-pole's 30 cells about 4.4 MB against about 1 MB."""
+    import io
+
     import matplotlib.pyplot as plt
+    from PIL import Image  # a dependency of matplotlib
 
     fig = diagnostics_figure(experiment, runs, curves)
     out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, dpi=110)
+    rendered = io.BytesIO()
+    fig.savefig(rendered, format="png", dpi=DIAGNOSTICS_DPI)
     plt.close(fig)
+    rendered.seek(0)
+    with Image.open(rendered) as image:
+        image.convert("RGB").quantize(colors=256).save(out_png, format="PNG", optimize=True)
 
 
 def write_diagnostics_report(

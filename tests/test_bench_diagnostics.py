@@ -8,6 +8,7 @@ import json
 import numpy as np
 from _bench_helpers import as_if_committed, table_row
 from conftest import DEEPS, NOISE, SAC, SMALL_MODEL, read_scalars, run_tiny
+from PIL import Image
 
 from bench import diagnostics
 
@@ -62,7 +63,9 @@ def test_diagnostics_report_from_summaries_and_saved_curves(tmp_path):
 def test_diagnostics_plot_has_one_cell_per_method_and_noise_four_to_a_row(tmp_path):
     """Five (method, noise) cells from seven runs: the seeds of a cell share its panels, cells
     come in the tables' order, and the plot wraps after four cells (2 rows of cells, each 4.5 x
-    6 inches at 110 dpi), so its width does not grow with the number of runs."""
+    6 inches at 90 dpi), so its width does not grow with the number of runs. It is saved as a
+    palette PNG, whose pixels are those of the full-colour figure to within the palette's
+    rounding."""
     runs = []
     for method, noise, seed in [
         ("deeps", 1.0, 2),
@@ -101,4 +104,13 @@ def test_diagnostics_plot_has_one_cell_per_method_and_noise_four_to_a_row(tmp_pa
     out = tmp_path / "plot.png"
     diagnostics.plot_diagnostics("sparse-cartpole", runs, out)
     width, height = int.from_bytes(out.read_bytes()[16:20]), int.from_bytes(out.read_bytes()[20:24])
-    assert (width, height) == (round(4 * 4.5 * 110), 2 * 6 * 110)
+    assert (width, height) == (round(4 * 4.5 * 90), 2 * 6 * 90)
+    with Image.open(out) as saved:
+        assert saved.mode == "P"
+        palette_pixels = np.asarray(saved.convert("RGB"), dtype=float)
+    fig = diagnostics.diagnostics_figure("sparse-cartpole", runs)
+    fig.set_dpi(90)  # the canvas is drawn at the figure's own dpi; compare at the saved one
+    fig.canvas.draw()
+    full_colour = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(float)
+    assert full_colour.shape == palette_pixels.shape
+    assert np.abs(full_colour - palette_pixels).mean() < 2.0

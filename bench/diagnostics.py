@@ -158,9 +158,9 @@ def diagnostics_figure(experiment: str, runs: list[dict], curves: Optional[dict]
 def plot_diagnostics(
     experiment: str, runs: list[dict], out_png: Path, curves: Optional[dict] = None
 ) -> None:
-    """diagnostics_figure saved to out_png as a 256-colour palette PNG: the figure is rewritten
-    with every committed run, and its antialiased lines make a full-colour PNG of the sparse
-    cart-pole's 30 cells about 4.4 MB against about 1 MB."""
+    """diagnostics_figure saved to out_png as a 256-colour palette PNG at DIAGNOSTICS_DPI: the
+    figure is rewritten with every committed run, and for the sparse cart-pole's 27 cells its
+    antialiased lines made 4.4 MB in full colour at 110 dpi, against 1.0 MB this way."""
     import io
 
     import matplotlib.pyplot as plt
